@@ -1,0 +1,214 @@
+"""The base station's round state machine (sans-IO).
+
+``start_round`` announces a round for a member set and graph snapshot; ``handle`` takes
+aggregates; once every contributor (members plus the dummy, if the graph uses it) has sent one,
+it adds them, takes the arg-min and returns the Result. ``member_left`` and ``tick`` abort a
+round that can no longer complete correctly, so a round either yields the right answer for its
+exact member set or no answer at all.
+
+The base station never sees a cost: only per-contributor partial sums, which are uniform ring
+vectors except for their total, the masked aggregate.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import ring
+from .errors import ConfigError, LocalProtocolError, RemoteProtocolError
+from .events import Decided, Output, Phase, RoundFailed
+from .graph import Digraph
+from .grid import SpeedGrid
+from .messages import Abort, Aggregate, Announce, Arithmetic, MaskMode, Message, Result, kind_of
+from .vehicle import mask_bound
+
+
+@dataclass(frozen=True, slots=True)
+class RoundParams:
+    """Per-zone round parameters, validated once (ConfigError names the field)."""
+
+    zone: str = "zone-0"
+    grid: SpeedGrid = field(default_factory=SpeedGrid)
+    arithmetic: Arithmetic = Arithmetic.RING
+    frac_bits: int = 16
+    mask: MaskMode = MaskMode.AFFINE
+    affine_a: float = 1.0
+    affine_b: float = 0.0
+    timeout_s: float = 2.0
+    cost_bound: float = 1.0e6
+
+    def __post_init__(self) -> None:
+        ring.FixedPoint(self.frac_bits)
+        if not self.zone:
+            raise ConfigError("zone must be a non-empty id")
+        if not (self.affine_a > 0 and np.isfinite(self.affine_a) and np.isfinite(self.affine_b)):
+            raise ConfigError(f"mapping must have finite a > 0 and finite b, got ({self.affine_a}, {self.affine_b})")
+        if not (self.timeout_s > 0 and np.isfinite(self.timeout_s)):
+            raise ConfigError(f"timeout_s must be > 0, got {self.timeout_s}")
+        if not (self.cost_bound > 0 and np.isfinite(self.cost_bound)):
+            raise ConfigError(f"cost_bound must be > 0, got {self.cost_bound}")
+
+
+@dataclass(slots=True)
+class _Collect:
+    announce: Announce
+    phase: Phase
+    deadline: float
+    started: float
+    sums: dict[str, NDArray[np.uint64] | NDArray[np.float64]] = field(default_factory=dict)
+
+
+class BaseStationMachine:
+    """One zone's base station. Round ids increase strictly; the first is ``first_round``."""
+
+    def __init__(self, base_id: str, params: RoundParams, *, dummy_id: str | None = None, first_round: int = 1) -> None:
+        self.base_id = base_id
+        self.params = params
+        self.dummy_id = dummy_id
+        self._next_round = first_round
+        self._round: _Collect | None = None
+
+    @property
+    def phase(self) -> Phase:
+        return Phase.IDLE if self._round is None else self._round.phase
+
+    @property
+    def current(self) -> Announce | None:
+        return None if self._round is None else self._round.announce
+
+    @property
+    def started_at(self) -> float | None:
+        return None if self._round is None else self._round.started
+
+    def in_progress(self) -> bool:
+        return self._round is not None and self._round.phase is Phase.COLLECTING
+
+    def start_round(self, members: Iterable[str], graph: Digraph, now: float, *, epoch: int = 0) -> list[Output]:
+        """Announce a round over ``members`` using ``graph`` (restricted to the members).
+
+        Sinks are attached to the dummy; without a dummy a sink is a LocalProtocolError, since
+        it could not split its secret. An unfinished round is aborted first.
+        """
+        names = tuple(sorted(set(members)))
+        if not names:
+            raise LocalProtocolError("a round needs at least one member", round_id=None, sender=None,
+                                     phase=self.phase.value)  # fmt: skip
+        sub = Digraph.from_edges(names, {v: [t for t in graph.out.get(v, ()) if t in names] for v in names})
+        dummy: str | None = None
+        if sub.sinks():
+            if self.dummy_id is None:
+                raise LocalProtocolError(f"members {list(sub.sinks())} have no out-neighbour and no dummy is set",
+                                         round_id=None, sender=None, phase=self.phase.value)  # fmt: skip
+            sub = sub.with_dummy(self.dummy_id)
+            dummy = self.dummy_id
+        p = self.params
+        announce = Announce(
+            round_id=self._next_round, zone=p.zone, base=self.base_id, members=names,
+            graph=tuple((v, sub.out[v]) for v in sub.nodes), dummy=dummy,
+            grid_lo_kmh=p.grid.lo_kmh, grid_hi_kmh=p.grid.hi_kmh, grid_m=p.grid.m,
+            arithmetic=p.arithmetic, frac_bits=p.frac_bits, mask=p.mask,
+            affine_a=p.affine_a, affine_b=p.affine_b, timeout_s=p.timeout_s, epoch=epoch,
+            cost_bound=p.cost_bound,
+        )  # fmt: skip
+        if p.arithmetic is Arithmetic.RING:
+            try:
+                ring.check_capacity(ring.FixedPoint(p.frac_bits), max_abs_value=mask_bound(announce),
+                                    parties=len(announce.contributors))  # fmt: skip
+            except ConfigError as exc:
+                raise LocalProtocolError(str(exc), round_id=announce.round_id, sender=None,
+                                         phase=self.phase.value) from exc  # fmt: skip
+        out: list[Output] = self._abort("superseded by a newer round") if self.in_progress() else []
+        self._next_round += 1
+        self._round = _Collect(announce, Phase.COLLECTING, now + p.timeout_s, now)
+        out.append(announce)
+        return out
+
+    def handle(self, message: Message, now: float, sender: str | None = None) -> list[Output]:
+        """Take an authenticated aggregate; anything else is a RemoteProtocolError."""
+        r = self._round
+        rid = getattr(message, "round_id", None)
+        who = sender if sender is not None else getattr(message, "sender", None)
+
+        def error(reason: str) -> RemoteProtocolError:
+            return RemoteProtocolError(reason, round_id=rid, sender=who, phase=self.phase.value)
+
+        if not isinstance(message, Aggregate):
+            raise error(f"the base station does not accept {kind_of(message).value}")
+        if r is None or message.round_id != r.announce.round_id:
+            raise error("aggregate for a round that is not the current one")
+        if r.phase is not Phase.COLLECTING:
+            if r.sums.get(message.sender) is not None and np.array_equal(r.sums[message.sender], message.vector.array()):
+                return []
+            raise error("aggregate after the round ended")
+        a = r.announce
+        if message.sender not in a.contributors:
+            raise error("aggregate from a node that is not a contributor this round")
+        vec = message.vector
+        if vec.dtype != a.dtype or len(vec) != a.grid_m:
+            raise error(f"aggregate is {vec.dtype}[{len(vec)}], round needs {a.dtype}[{a.grid_m}]")
+        arr = vec.array()
+        if message.sender in r.sums:
+            if np.array_equal(r.sums[message.sender], arr):
+                return []
+            raise error("second, different aggregate from the same sender")
+        r.sums[message.sender] = arr
+        if len(r.sums) < len(a.contributors):
+            return []
+        return self._decide(r)
+
+    def member_left(self, member: str, now: float) -> list[Output]:
+        """A member vanished: the current round cannot complete correctly, so abort it."""
+        r = self._round
+        if r is not None and r.phase is Phase.COLLECTING and member in r.announce.members:
+            return self._abort(f"member {member} left")
+        return []
+
+    def tick(self, now: float) -> list[Output]:
+        r = self._round
+        if r is not None and r.phase is Phase.COLLECTING and now > r.deadline:
+            missing = sorted(set(r.announce.contributors) - set(r.sums))
+            return self._abort(f"deadline passed; missing {', '.join(missing[:5])}")
+        return []
+
+    def missing(self) -> tuple[str, ...]:
+        r = self._round
+        return () if r is None else tuple(sorted(set(r.announce.contributors) - set(r.sums)))
+
+    @staticmethod
+    def _total(r: _Collect) -> NDArray[np.uint64] | NDArray[np.float64]:
+        parts = [r.sums[c] for c in sorted(r.sums)]
+        if r.announce.arithmetic is Arithmetic.RING:
+            total = np.zeros(r.announce.grid_m, dtype=np.uint64)
+            for p in parts:
+                total += p  # wraps mod 2^64
+            return total
+        return np.asarray(np.sum(np.stack(parts), axis=0), dtype=np.float64)
+
+    def _decide(self, r: _Collect) -> list[Output]:
+        a = r.announce
+        total = self._total(r)
+        # In the ring the masked aggregate is a signed (two's complement) fixed-point vector.
+        index = int(np.argmin(total.view(np.int64) if a.arithmetic is Arithmetic.RING else total))
+        r.phase = Phase.DONE
+        return [Result(a.round_id, index, a.members), Decided(a.round_id, index, a.members)]
+
+    def _abort(self, reason: str) -> list[Output]:
+        r = self._round
+        assert r is not None
+        r.phase = Phase.ABORTED
+        reason = reason[:256]
+        return [Abort(r.announce.round_id, reason), RoundFailed(r.announce.round_id, reason)]
+
+    def aggregate_curve(self) -> NDArray[np.float64] | None:
+        """The decoded masked aggregate of a decided round: what the base station can see."""
+        r = self._round
+        if r is None or r.phase is not Phase.DONE:
+            return None
+        total = self._total(r)
+        if r.announce.arithmetic is Arithmetic.RING:
+            return ring.FixedPoint(r.announce.frac_bits).decode(total.view(np.uint64))
+        return np.asarray(total, dtype=np.float64)

@@ -1,0 +1,255 @@
+"""The msgpack codec: wire keys, byte layout, exact-type decoding.
+
+Layout. Every message travels as an **envelope**, a msgpack map with exactly these keys::
+
+    {"v": int  protocol version (PROTOCOL_VERSION),
+     "k": str  message kind ("announce" | "share" | "aggregate" | "result" | "abort"),
+     "f": str  the sender's node id (whose key signed or sealed it),
+     "b": bin  the body: a msgpack map, below,
+     "s": bin  Ed25519 signature over "b" (64 bytes), or empty for shares, which are
+               authenticated by their sealing instead}
+
+Bodies (all keys required, no others allowed)::
+
+    announce : r:int z:str base:str mem:[str] g:{str:[str]} dummy:str|nil
+               lo:float hi:float m:int ar:str fb:int mask:str a:float b:float to:float ep:int
+               cb:float
+    share    : r:int from:str to:str sealed:bin
+    aggregate: r:int from:str vec:VEC
+    result   : r:int idx:int mem:[str]
+    abort    : r:int why:str
+    VEC      : {dt:str ("<u8" | "<f8"), n:int, d:bin (n * 8 bytes, little-endian)}
+
+A share's sealed payload is the VEC map of its vector. Decoding checks exact types (a bool is
+not an int, an int is not a float), rejects missing or extra keys and any size mismatch, and
+raises :class:`CodecError` on anything malformed; it never unpickles.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+
+from .errors import CodecError
+from .messages import (
+    PROTOCOL_VERSION,
+    Abort,
+    Aggregate,
+    Announce,
+    Arithmetic,
+    Kind,
+    MaskMode,
+    Message,
+    Result,
+    Share,
+    Vector,
+    kind_of,
+)
+
+MAX_FRAME_BYTES = 8 * 1024 * 1024
+
+ENVELOPE_KEYS = frozenset({"v", "k", "f", "b", "s"})
+VECTOR_KEYS = frozenset({"dt", "n", "d"})
+BODY_KEYS: dict[Kind, frozenset[str]] = {
+    Kind.ANNOUNCE: frozenset(
+        {"r", "z", "base", "mem", "g", "dummy", "lo", "hi", "m", "ar", "fb", "mask", "a", "b", "to", "ep", "cb"}
+    ),
+    Kind.SHARE: frozenset({"r", "from", "to", "sealed"}),
+    Kind.AGGREGATE: frozenset({"r", "from", "vec"}),
+    Kind.RESULT: frozenset({"r", "idx", "mem"}),
+    Kind.ABORT: frozenset({"r", "why"}),
+}
+
+
+@dataclass(frozen=True, slots=True)
+class Envelope:
+    """A decoded envelope: the body is still bytes, so a signature can be checked over it."""
+
+    kind: Kind
+    sender: str
+    body: bytes
+    signature: bytes
+
+
+# ---------------------------------------------------------------- low level
+
+
+def _pack(obj: Any) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True)  # type: ignore[no-any-return]
+
+
+def _unpack(data: bytes, what: str) -> Any:
+    if not isinstance(data, (bytes, bytearray)):
+        raise CodecError(f"{what}: expected bytes, got {type(data).__name__}")
+    if len(data) > MAX_FRAME_BYTES:
+        raise CodecError(f"{what}: {len(data)} bytes exceeds the {MAX_FRAME_BYTES}-byte limit")
+    try:
+        return msgpack.unpackb(bytes(data), raw=False, strict_map_key=True, use_list=True)
+    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError, TypeError) as exc:
+        raise CodecError(f"{what}: not valid msgpack ({exc})") from exc
+
+
+def _map(obj: Any, keys: frozenset[str], what: str) -> dict[str, Any]:
+    if type(obj) is not dict:
+        raise CodecError(f"{what}: expected a map, got {type(obj).__name__}")
+    got = set(obj)
+    if got != keys:
+        missing, extra = sorted(keys - got), sorted(got - keys)
+        raise CodecError(f"{what}: missing keys {missing}, unexpected keys {extra}")
+    return obj
+
+
+def _typed(obj: dict[str, Any], key: str, typ: type, what: str) -> Any:
+    value = obj[key]
+    if type(value) is not typ:
+        raise CodecError(f"{what}.{key}: expected {typ.__name__}, got {type(value).__name__}")
+    return value
+
+
+def _str_list(obj: dict[str, Any], key: str, what: str) -> tuple[str, ...]:
+    value = _typed(obj, key, list, what)
+    if any(type(x) is not str for x in value):
+        raise CodecError(f"{what}.{key}: expected a list of str")
+    return tuple(value)
+
+
+def _build(cls: type, what: str, **kwargs: Any) -> Any:
+    try:
+        return cls(**kwargs)
+    except ValueError as exc:
+        raise CodecError(f"{what}: {exc}") from exc
+
+
+# ---------------------------------------------------------------- vectors
+
+
+def _vector_obj(vector: Vector) -> dict[str, Any]:
+    return {"dt": vector.dtype, "n": len(vector), "d": vector.data}
+
+
+def _vector_from(obj: Any, what: str) -> Vector:
+    m = _map(obj, VECTOR_KEYS, what)
+    dt = _typed(m, "dt", str, what)
+    n = _typed(m, "n", int, what)
+    data = _typed(m, "d", bytes, what)
+    if n < 0 or len(data) != 8 * n:
+        raise CodecError(f"{what}: length {n} does not match {len(data)} data bytes")
+    vec: Vector = _build(Vector, what, dtype=dt, data=data)
+    return vec
+
+
+def encode_vector(vector: Vector) -> bytes:
+    """The bytes a share seals: the VEC map."""
+    return _pack(_vector_obj(vector))
+
+
+def decode_vector(data: bytes) -> Vector:
+    return _vector_from(_unpack(data, "vector"), "vector")
+
+
+# ---------------------------------------------------------------- bodies
+
+
+def encode_body(message: Message) -> bytes:
+    """The body bytes of ``message`` (what a signature covers)."""
+    obj: dict[str, Any]
+    if isinstance(message, Announce):
+        obj = {
+            "r": message.round_id, "z": message.zone, "base": message.base,
+            "mem": list(message.members), "g": {v: list(o) for v, o in message.graph},
+            "dummy": message.dummy, "lo": float(message.grid_lo_kmh), "hi": float(message.grid_hi_kmh),
+            "m": message.grid_m, "ar": message.arithmetic.value, "fb": message.frac_bits,
+            "mask": message.mask.value, "a": float(message.affine_a), "b": float(message.affine_b),
+            "to": float(message.timeout_s), "ep": message.epoch, "cb": float(message.cost_bound),
+        }  # fmt: skip
+    elif isinstance(message, Share):
+        obj = {"r": message.round_id, "from": message.sender, "to": message.recipient, "sealed": message.sealed}
+    elif isinstance(message, Aggregate):
+        obj = {"r": message.round_id, "from": message.sender, "vec": _vector_obj(message.vector)}
+    elif isinstance(message, Result):
+        obj = {"r": message.round_id, "idx": message.wire_index, "mem": list(message.members)}
+    elif isinstance(message, Abort):
+        obj = {"r": message.round_id, "why": message.reason}
+    else:
+        raise TypeError(f"not a protocol message: {type(message).__name__}")
+    return _pack(obj)
+
+
+def _enum(enum: type, value: str, what: str) -> Any:
+    try:
+        return enum(value)
+    except ValueError as exc:
+        raise CodecError(f"{what}: unknown value {value!r}") from exc
+
+
+def decode_body(kind: Kind, body: bytes) -> Message:
+    """Decode a body of a known kind. Raises CodecError on anything malformed."""
+    what = kind.value
+    m = _map(_unpack(body, what), BODY_KEYS[kind], what)
+    r = _typed(m, "r", int, what)
+    if kind is Kind.ANNOUNCE:
+        graph_obj = _typed(m, "g", dict, what)
+        graph: list[tuple[str, tuple[str, ...]]] = []
+        for v in sorted(graph_obj):
+            graph.append((v, _str_list(graph_obj, v, f"{what}.g")))
+        dummy = m["dummy"]
+        if dummy is not None and type(dummy) is not str:
+            raise CodecError(f"{what}.dummy: expected str or nil")
+        return _build(
+            Announce, what, round_id=r, zone=_typed(m, "z", str, what), base=_typed(m, "base", str, what),
+            members=_str_list(m, "mem", what), graph=tuple(graph), dummy=dummy,
+            grid_lo_kmh=_typed(m, "lo", float, what), grid_hi_kmh=_typed(m, "hi", float, what),
+            grid_m=_typed(m, "m", int, what), arithmetic=_enum(Arithmetic, _typed(m, "ar", str, what), what),
+            frac_bits=_typed(m, "fb", int, what), mask=_enum(MaskMode, _typed(m, "mask", str, what), what),
+            affine_a=_typed(m, "a", float, what), affine_b=_typed(m, "b", float, what),
+            timeout_s=_typed(m, "to", float, what), epoch=_typed(m, "ep", int, what),
+            cost_bound=_typed(m, "cb", float, what),
+        )  # type: ignore[no-any-return]  # fmt: skip
+    if kind is Kind.SHARE:
+        return _build(  # type: ignore[no-any-return]
+            Share, what, round_id=r, sender=_typed(m, "from", str, what),
+            recipient=_typed(m, "to", str, what), sealed=_typed(m, "sealed", bytes, what),
+        )  # fmt: skip
+    if kind is Kind.AGGREGATE:
+        return _build(  # type: ignore[no-any-return]
+            Aggregate, what, round_id=r, sender=_typed(m, "from", str, what),
+            vector=_vector_from(m["vec"], f"{what}.vec"),
+        )  # fmt: skip
+    if kind is Kind.RESULT:
+        return _build(  # type: ignore[no-any-return]
+            Result, what, round_id=r, wire_index=_typed(m, "idx", int, what), members=_str_list(m, "mem", what)
+        )
+    return _build(Abort, what, round_id=r, reason=_typed(m, "why", str, what))  # type: ignore[no-any-return]
+
+
+# ---------------------------------------------------------------- envelopes
+
+
+def encode_envelope(kind: Kind, sender: str, body: bytes, signature: bytes) -> bytes:
+    return _pack({"v": PROTOCOL_VERSION, "k": kind.value, "f": sender, "b": body, "s": signature})
+
+
+def decode_envelope(data: bytes) -> Envelope:
+    """Decode the outer map; the body stays bytes. Raises CodecError."""
+    m = _map(_unpack(data, "envelope"), ENVELOPE_KEYS, "envelope")
+    version = _typed(m, "v", int, "envelope")
+    if version != PROTOCOL_VERSION:
+        raise CodecError(f"envelope: protocol version {version}, expected {PROTOCOL_VERSION}")
+    kind = _enum(Kind, _typed(m, "k", str, "envelope"), "envelope.k")
+    sender = _typed(m, "f", str, "envelope")
+    if not sender:
+        raise CodecError("envelope.f: empty sender")
+    return Envelope(kind, sender, _typed(m, "b", bytes, "envelope"), _typed(m, "s", bytes, "envelope"))
+
+
+def encode_message(message: Message, sender: str, signature: bytes = b"") -> bytes:
+    """Unsigned convenience: envelope(body(message)). Signing lives in auth.py."""
+    return encode_envelope(kind_of(message), sender, encode_body(message), signature)
+
+
+def decode_message(data: bytes) -> tuple[Envelope, Message]:
+    """Decode an envelope and its body, without checking the signature."""
+    env = decode_envelope(data)
+    return env, decode_body(env.kind, env.body)

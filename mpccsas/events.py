@@ -1,0 +1,69 @@
+"""What the round state machines return besides messages: events for the shell to act on."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+from typing import Protocol
+
+from .messages import Message
+
+
+class Phase(str, Enum):
+    IDLE = "idle"
+    """No round, or a round we are not a member of."""
+    SHARING = "sharing"
+    """Vehicle/dummy: shares sent, waiting for in-neighbours' shares."""
+    AWAITING_RESULT = "awaiting-result"
+    """Vehicle/dummy: aggregate sent."""
+    COLLECTING = "collecting"
+    """Base station: announce sent, waiting for aggregates."""
+    DONE = "done"
+    ABORTED = "aborted"
+
+
+@dataclass(frozen=True, slots=True)
+class Advice:
+    """A vehicle learnt the round's advised speed."""
+
+    round_id: int
+    speed_kmh: float
+    grid_index: int
+
+
+@dataclass(frozen=True, slots=True)
+class Decided:
+    """The base station decided a round (it knows only the wire index)."""
+
+    round_id: int
+    wire_index: int
+    members: tuple[str, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class RoundFailed:
+    """The round ended without a result (abort, deadline, member left)."""
+
+    round_id: int
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
+class Rejected:
+    """A buffered message that failed once its round started (direct messages raise instead)."""
+
+    round_id: int
+    sender: str
+    reason: str
+
+
+Event = Advice | Decided | RoundFailed | Rejected
+Output = Message | Event
+
+
+class Sealer(Protocol):
+    """End-to-end sealing of share payloads (auth.Keyring implements it)."""
+
+    def seal(self, recipient: str, round_id: int, plaintext: bytes) -> bytes: ...
+
+    def unseal(self, sender: str, round_id: int, sealed: bytes) -> bytes: ...

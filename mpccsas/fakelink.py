@@ -1,0 +1,114 @@
+"""An in-memory link that runs whole rounds between role machines, through real bytes.
+
+Every message is packed (codec + signature or sealing) by its sender's keyring and unpacked by
+the receiver's, exactly as over zenoh, so the unit tests and the paper experiment exercise the
+full stack without a network. Delivery order can be shuffled by an injected Generator to show
+that arrival order does not matter.
+"""
+
+from __future__ import annotations
+
+from collections import Counter, deque
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .auth import Identity, KeyDirectory, Keyring
+from .basestation import BaseStationMachine
+from .errors import MpccsasError
+from .events import Advice, Decided, Output, Rejected, RoundFailed
+from .graph import Digraph
+from .messages import Abort, Aggregate, Announce, Message, Result, Share, kind_of
+from .vehicle import _Participant
+
+
+@dataclass(slots=True)
+class RoundOutcome:
+    decided: Decided | None = None
+    advice: dict[str, Advice] = field(default_factory=dict)
+    failed: list[RoundFailed] = field(default_factory=list)
+    rejected: list[Rejected] = field(default_factory=list)
+    bytes_by_kind: Counter[str] = field(default_factory=Counter)
+    messages_by_kind: Counter[str] = field(default_factory=Counter)
+
+
+def make_keyrings(ids: Iterable[str], rng: np.random.Generator) -> dict[str, Keyring]:
+    """Keyrings for ``ids`` that all know each other (seeded, for tests and experiments)."""
+    directory = KeyDirectory()
+    identities = {i: Identity.from_seed(i, rng.bytes(32)) for i in ids}
+    for i, ident in identities.items():
+        directory.add(i, ident.public_key)
+    return {i: Keyring(ident, directory) for i, ident in identities.items()}
+
+
+class FakeLink:
+    """Routes packed messages between a base station and participants (vehicles, dummy)."""
+
+    def __init__(
+        self,
+        base: BaseStationMachine,
+        keyrings: dict[str, Keyring],
+        participants: dict[str, _Participant],
+        *,
+        shuffle: np.random.Generator | None = None,
+    ) -> None:
+        self.base = base
+        self.keyrings = keyrings
+        self.participants = participants
+        self._shuffle = shuffle
+        self._queue: deque[tuple[str, bytes]] = deque()
+
+    def _post(self, sender: str, message: Message, outcome: RoundOutcome) -> None:
+        data = self.keyrings[sender].pack(message)
+        kind = kind_of(message).value
+        if isinstance(message, (Announce, Result, Abort)):
+            targets = list(self.participants)
+        elif isinstance(message, Share):
+            targets = [message.recipient]
+        elif isinstance(message, Aggregate):
+            targets = [self.base.base_id]
+        for t in targets:
+            outcome.bytes_by_kind[kind] += len(data)
+            outcome.messages_by_kind[kind] += 1
+            self._queue.append((t, data))
+
+    def _emit(self, sender: str, outputs: list[Output], outcome: RoundOutcome) -> None:
+        for o in outputs:
+            if isinstance(o, Advice):
+                outcome.advice[sender] = o
+            elif isinstance(o, Decided):
+                outcome.decided = o
+            elif isinstance(o, RoundFailed):
+                outcome.failed.append(o)
+            elif isinstance(o, Rejected):
+                outcome.rejected.append(o)
+            else:
+                self._post(sender, o, outcome)
+
+    def inject(self, recipient: str, data: bytes) -> None:
+        """Queue raw bytes for ``recipient`` (tests use it for malformed and forged frames)."""
+        self._queue.append((recipient, data))
+
+    def run_round(self, members: Iterable[str], graph: Digraph, now: float = 0.0, epoch: int = 0) -> RoundOutcome:
+        outcome = RoundOutcome()
+        self._emit(self.base.base_id, self.base.start_round(members, graph, now, epoch=epoch), outcome)
+        self.drain(now, outcome)
+        return outcome
+
+    def drain(self, now: float, outcome: RoundOutcome) -> None:
+        """Deliver until the queue is empty; rejections become Rejected entries, never raise."""
+        while self._queue:
+            if self._shuffle is not None and len(self._queue) > 1:
+                self._queue.rotate(-int(self._shuffle.integers(len(self._queue))))
+            recipient, data = self._queue.popleft()
+            try:
+                sender, message = self.keyrings[recipient].unpack(data)
+                if recipient == self.base.base_id:
+                    outputs = self.base.handle(message, now, sender)
+                else:
+                    outputs = self.participants[recipient].handle(message, now, sender)
+            except MpccsasError as exc:
+                outcome.rejected.append(Rejected(-1, recipient, str(exc)))
+                continue
+            self._emit(recipient, outputs, outcome)

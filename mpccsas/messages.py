@@ -1,0 +1,247 @@
+"""The protocol's wire messages: frozen dataclasses validated on construction.
+
+Construction validates every field, so a message object that exists is well formed; the codec
+(codec.py) holds the wire keys and the byte layout. Vectors are carried as :class:`Vector` (dtype tag plus raw
+little-endian bytes) and checked against the round's announce by the state machines.
+
+Round flow: Announce (base -> all), Share (vehicle -> out-neighbour, sealed), Aggregate
+(vehicle/dummy -> base, signed), Result (base -> all, signed) or Abort (base -> all, signed).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+from numpy.typing import NDArray
+
+PROTOCOL_VERSION = 1
+
+# Dtype tags allowed on the wire: ring shares and the paper's real-valued parts.
+DTYPE_RING = "<u8"
+DTYPE_REAL = "<f8"
+DTYPES = (DTYPE_RING, DTYPE_REAL)
+
+MAX_ID_LEN = 64
+MAX_MEMBERS = 4096
+MAX_GRID = 100_000
+
+
+class Kind(str, Enum):
+    ANNOUNCE = "announce"
+    SHARE = "share"
+    AGGREGATE = "aggregate"
+    RESULT = "result"
+    ABORT = "abort"
+
+
+class Arithmetic(str, Enum):
+    RING = "ring"
+    """Shares in Z_2^64: a single share is uniform (the default)."""
+    REAL = "real"
+    """The paper's real-valued splitting, for reproducing its figures only."""
+
+
+class MaskMode(str, Enum):
+    AFFINE = "affine"
+    """The announce's public (a, b): the paper's g(x) = a x + b."""
+    GROUP = "group"
+    """a, b derived per round from the vehicles' group secret."""
+    GROUP_PERMUTED = "group-permuted"
+    """As GROUP, plus a secret permutation of the grid positions."""
+
+
+def _check_id(what: str, value: str) -> None:
+    if not isinstance(value, str) or not 0 < len(value) <= MAX_ID_LEN:
+        raise ValueError(f"{what} must be a non-empty str of at most {MAX_ID_LEN} chars, got {value!r}")
+
+
+def _check_round(value: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < 2**63:
+        raise ValueError(f"round id must be an int in [0, 2^63), got {value!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class Vector:
+    """A numeric vector on the wire: dtype tag and raw little-endian bytes (8 bytes/element)."""
+
+    dtype: str
+    data: bytes
+
+    def __post_init__(self) -> None:
+        if self.dtype not in DTYPES:
+            raise ValueError(f"vector dtype must be one of {DTYPES}, got {self.dtype!r}")
+        if not isinstance(self.data, bytes) or len(self.data) % 8:
+            raise ValueError("vector data must be bytes of a multiple of 8 length")
+
+    def __len__(self) -> int:
+        return len(self.data) // 8
+
+    @classmethod
+    def of(cls, array: NDArray[np.uint64] | NDArray[np.float64]) -> Vector:
+        arr = np.asarray(array)
+        if arr.dtype == np.uint64:
+            return cls(DTYPE_RING, arr.astype("<u8", copy=False).tobytes())
+        if arr.dtype == np.float64:
+            return cls(DTYPE_REAL, arr.astype("<f8", copy=False).tobytes())
+        raise ValueError(f"only uint64 and float64 vectors travel, got {arr.dtype}")
+
+    def array(self) -> NDArray[np.uint64] | NDArray[np.float64]:
+        """A read-only view of the data (np.frombuffer; never pickle)."""
+        return np.frombuffer(self.data, dtype=self.dtype)
+
+
+@dataclass(frozen=True, slots=True)
+class Announce:
+    round_id: int
+    zone: str
+    base: str
+    members: tuple[str, ...]
+    # out-neighbours of every member and of the dummy (if any), as sorted pairs for hashability
+    graph: tuple[tuple[str, tuple[str, ...]], ...]
+    dummy: str | None
+    grid_lo_kmh: float
+    grid_hi_kmh: float
+    grid_m: int
+    arithmetic: Arithmetic
+    frac_bits: int
+    mask: MaskMode
+    affine_a: float
+    affine_b: float
+    timeout_s: float
+    epoch: int
+    cost_bound: float
+    """Public bound on |f_i(s)|; with the mask and N it proves the ring sum cannot overflow."""
+
+    def __post_init__(self) -> None:
+        _check_round(self.round_id)
+        _check_id("zone", self.zone)
+        _check_id("base", self.base)
+        if not 0 < len(self.members) <= MAX_MEMBERS:
+            raise ValueError(f"members must hold 1..{MAX_MEMBERS} ids")
+        for m in self.members:
+            _check_id("member", m)
+        if len(set(self.members)) != len(self.members):
+            raise ValueError("member ids must be unique")
+        if self.dummy is not None:
+            _check_id("dummy", self.dummy)
+            if self.dummy in self.members:
+                raise ValueError("the dummy id must not be a member id")
+        nodes = set(self.members) | ({self.dummy} if self.dummy else set())
+        heads = [v for v, _ in self.graph]
+        if sorted(heads) != sorted(nodes):
+            raise ValueError("graph must list exactly the members and the dummy")
+        for v, outs in self.graph:
+            for t in outs:
+                if t not in nodes or t == v:
+                    raise ValueError(f"graph edge {v} -> {t} is invalid")
+            if v != self.dummy and not outs:
+                raise ValueError(f"member {v} has out-degree 0; the dummy must be attached")
+        if self.dummy is not None and dict(self.graph)[self.dummy]:
+            raise ValueError("the dummy has no out-neighbours")
+        if not (math.isfinite(self.grid_lo_kmh) and math.isfinite(self.grid_hi_kmh)):
+            raise ValueError("grid bounds must be finite")
+        if not 0 < self.grid_lo_kmh < self.grid_hi_kmh:
+            raise ValueError("grid needs 0 < lo < hi")
+        if isinstance(self.grid_m, bool) or not 2 <= self.grid_m <= MAX_GRID:
+            raise ValueError(f"grid_m must be in [2, {MAX_GRID}]")
+        if isinstance(self.frac_bits, bool) or not 0 <= self.frac_bits <= 52:
+            raise ValueError("frac_bits must be in [0, 52]")
+        if not (math.isfinite(self.affine_a) and self.affine_a > 0 and math.isfinite(self.affine_b)):
+            raise ValueError("affine mapping needs a finite a > 0 and a finite b")
+        if not (math.isfinite(self.timeout_s) and self.timeout_s > 0):
+            raise ValueError("timeout_s must be a positive number")
+        if isinstance(self.epoch, bool) or not isinstance(self.epoch, int) or self.epoch < 0:
+            raise ValueError("epoch must be an int >= 0")
+        if not (math.isfinite(self.cost_bound) and self.cost_bound > 0):
+            raise ValueError("cost_bound must be a positive number")
+
+    @property
+    def dtype(self) -> str:
+        return DTYPE_RING if self.arithmetic is Arithmetic.RING else DTYPE_REAL
+
+    def out_of(self, node: str) -> tuple[str, ...]:
+        return dict(self.graph)[node]
+
+    def in_of(self, node: str) -> tuple[str, ...]:
+        return tuple(v for v, outs in self.graph if node in outs)
+
+    @property
+    def contributors(self) -> tuple[str, ...]:
+        """Everyone who sends an aggregate: all members plus the dummy if the graph uses it."""
+        return (*self.members, self.dummy) if self.dummy is not None else self.members
+
+
+@dataclass(frozen=True, slots=True)
+class Share:
+    round_id: int
+    sender: str
+    recipient: str
+    sealed: bytes
+    """The share's Vector encoding, sealed to the recipient (see codec.encode_vector)."""
+
+    def __post_init__(self) -> None:
+        _check_round(self.round_id)
+        _check_id("sender", self.sender)
+        _check_id("recipient", self.recipient)
+        if not isinstance(self.sealed, bytes) or not self.sealed:
+            raise ValueError("sealed payload must be non-empty bytes")
+
+
+@dataclass(frozen=True, slots=True)
+class Aggregate:
+    round_id: int
+    sender: str
+    vector: Vector
+
+    def __post_init__(self) -> None:
+        _check_round(self.round_id)
+        _check_id("sender", self.sender)
+
+
+@dataclass(frozen=True, slots=True)
+class Result:
+    round_id: int
+    wire_index: int
+    """Arg-min position in the (possibly permuted) aggregate; vehicles map it to a speed."""
+    members: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        _check_round(self.round_id)
+        if isinstance(self.wire_index, bool) or not 0 <= self.wire_index < MAX_GRID:
+            raise ValueError("wire_index out of range")
+
+
+@dataclass(frozen=True, slots=True)
+class Abort:
+    round_id: int
+    reason: str
+
+    def __post_init__(self) -> None:
+        _check_round(self.round_id)
+        if not isinstance(self.reason, str) or len(self.reason) > 256:
+            raise ValueError("reason must be a str of at most 256 chars")
+
+
+Message = Announce | Share | Aggregate | Result | Abort
+
+KIND_OF: dict[type, Kind] = {
+    Announce: Kind.ANNOUNCE,
+    Share: Kind.SHARE,
+    Aggregate: Kind.AGGREGATE,
+    Result: Kind.RESULT,
+    Abort: Kind.ABORT,
+}
+
+
+def kind_of(message: Message) -> Kind:
+    return KIND_OF[type(message)]
+
+
+def sender_of(message: Message, base: str) -> str:
+    """Who must have signed ``message`` (``base`` for the base station's messages)."""
+    if isinstance(message, (Share, Aggregate)):
+        return message.sender
+    return base

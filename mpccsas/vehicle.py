@@ -1,0 +1,335 @@
+"""The vehicle's and the dummy vehicle's round state machines (sans-IO).
+
+``handle(message, now)`` returns the messages to send and events for the shell; ``tick(now)``
+enforces the deadline. Both are tolerant of arrival order (a share that arrives before its
+round's announce is buffered), of exact duplicates (ignored) and reject stale rounds, unknown
+senders, wrong lengths and illegal (phase, message) pairs with a RemoteProtocolError.
+
+Per round a vehicle: evaluates its cost on the announced grid, applies the round's mask,
+encodes it in the ring (or keeps reals in the paper mode), splits it into deg+ + 1 shares, keeps
+one, seals one to each out-neighbour; once every in-neighbour's share is in it sends the sum of
+what it kept and received to the base station; the result's index maps back to a speed.
+The dummy does the same with no secret of its own: it only sums what its in-neighbours sent.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import codec, masks, ring, sharing
+from .errors import AuthError, CodecError, LocalProtocolError, MpccsasError, RemoteProtocolError
+from .events import Advice, Output, Phase, Rejected, RoundFailed, Sealer
+from .messages import (
+    Abort,
+    Aggregate,
+    Announce,
+    Arithmetic,
+    Kind,
+    MaskMode,
+    Message,
+    Result,
+    Share,
+    Vector,
+    kind_of,
+)
+
+F64 = NDArray[np.float64]
+CostFn = Callable[[F64], F64]
+
+MAX_BUFFERED = 1024
+MAX_ROUNDS_AHEAD = 4
+
+
+def round_mask(announce: Announce, group_secret: bytes | None) -> masks.Mask:
+    """The mask a member applies in ``announce``'s round."""
+    if announce.mask is MaskMode.AFFINE:
+        return masks.Mask(masks.AffineMap(announce.affine_a, announce.affine_b))
+    if group_secret is None:
+        raise LocalProtocolError(
+            "round uses a group mask but this node has no group secret",
+            round_id=announce.round_id, sender=announce.base, phase=Phase.IDLE.value,
+        )  # fmt: skip
+    return masks.derive_mask(
+        group_secret, announce.round_id, announce.grid_m, permute=announce.mask is MaskMode.GROUP_PERMUTED
+    )
+
+
+def mask_bound(announce: Announce) -> float:
+    """The largest |masked cost| any member may contribute in this round."""
+    if announce.mask is MaskMode.AFFINE:
+        return masks.AffineMap(announce.affine_a, announce.affine_b).bound(announce.cost_bound)
+    return masks.max_mask_bound(announce.cost_bound)
+
+
+@dataclass(slots=True)
+class _Round:
+    announce: Announce
+    phase: Phase
+    deadline: float
+    expected: frozenset[str]
+    kept: NDArray[np.uint64] | F64 | None = None
+    received: dict[str, bytes] = field(default_factory=dict)  # sender -> sealed (for dup checks)
+    vectors: dict[str, NDArray[np.uint64] | F64] = field(default_factory=dict)
+    mask: masks.Mask | None = None
+
+
+class _Participant:
+    """Shared machinery of vehicles and the dummy: round tracking, buffering, aggregation."""
+
+    def __init__(self, node_id: str, base_id: str, sealer: Sealer) -> None:
+        self.node_id = node_id
+        self.base_id = base_id
+        self._sealer = sealer
+        self._round: _Round | None = None
+        self._last_round_id = -1
+        self._buffer: dict[tuple[int, str], Share] = {}
+
+    # ------------------------------------------------------------ introspection
+    @property
+    def phase(self) -> Phase:
+        return Phase.IDLE if self._round is None else self._round.phase
+
+    @property
+    def round_id(self) -> int | None:
+        return None if self._round is None else self._round.announce.round_id
+
+    def _error(self, reason: str, message: Message | None = None, sender: str | None = None) -> RemoteProtocolError:
+        rid = getattr(message, "round_id", None) if message is not None else self.round_id
+        who = sender if sender is not None else getattr(message, "sender", None)
+        return RemoteProtocolError(reason, round_id=rid, sender=who, phase=self.phase.value)
+
+    # ------------------------------------------------------------ entry points
+    def handle(self, message: Message, now: float, sender: str | None = None) -> list[Output]:
+        """Feed one authenticated message. ``sender`` is the envelope's authenticated signer
+        (the shell passes it; base-station messages must come from the base)."""
+        if isinstance(message, (Announce, Result, Abort)) and sender is not None and sender != self.base_id:
+            raise self._error(f"{kind_of(message).value} not from the base station", message, sender)
+        rid = message.round_id
+        if isinstance(message, Announce):
+            return self._on_announce(message, now)
+        if rid <= self._last_round_id and (self._round is None or rid != self._round.announce.round_id):
+            raise self._error("stale round", message, sender)
+        if self._round is None or rid > self._round.announce.round_id:
+            if isinstance(message, Share):
+                return self._buffer_share(message)
+            raise self._error(f"{kind_of(message).value} for a round not announced", message, sender)
+        handler = _TABLE.get((self._round.phase, kind_of(message)))
+        if handler is None:
+            raise self._error(f"{kind_of(message).value} is illegal in this phase", message, sender)
+        return handler(self, message, now)
+
+    def tick(self, now: float) -> list[Output]:
+        r = self._round
+        if r is not None and r.phase in (Phase.SHARING, Phase.AWAITING_RESULT) and now > r.deadline:
+            r.phase = Phase.ABORTED
+            return [RoundFailed(r.announce.round_id, "deadline passed")]
+        return []
+
+    # ------------------------------------------------------------ handlers
+    def _on_announce(self, a: Announce, now: float) -> list[Output]:
+        current = self._round
+        if current is not None and a.round_id == current.announce.round_id:
+            if a == current.announce:
+                return []
+            raise self._error("conflicting announce for the current round", a)
+        if a.round_id <= self._last_round_id:
+            raise self._error("stale announce", a)
+        if a.base != self.base_id:
+            raise self._error(f"announce names base {a.base!r}", a)
+        self._last_round_id = a.round_id
+        out: list[Output] = []
+        if current is not None and current.phase in (Phase.SHARING, Phase.AWAITING_RESULT):
+            out.append(RoundFailed(current.announce.round_id, "superseded by a newer round"))
+        self._drop_buffer_below(a.round_id)
+        if self.node_id not in dict(a.graph):
+            self._round = _Round(a, Phase.IDLE, now + a.timeout_s, frozenset())
+            return out
+        self._round = _Round(a, Phase.SHARING, now + a.timeout_s, frozenset(a.in_of(self.node_id)))
+        out.extend(self._start(self._round))
+        for key in sorted(k for k in self._buffer if k[0] == a.round_id):
+            share = self._buffer.pop(key)
+            try:
+                out.extend(self.handle(share, now))
+            except MpccsasError as exc:
+                out.append(Rejected(share.round_id, share.sender, str(exc)))
+        out.extend(self._maybe_aggregate(self._round))
+        return out
+
+    def _on_share(self, s: Share, now: float) -> list[Output]:
+        r = self._current()
+        if s.recipient != self.node_id:
+            raise self._error("share addressed to another node", s)
+        if s.sender not in r.expected:
+            raise self._error("share from a node that is not an in-neighbour this round", s)
+        if s.sender in r.received:
+            if r.received[s.sender] == s.sealed:
+                return []
+            raise self._error("second, different share from the same sender", s)
+        try:
+            vec = codec.decode_vector(self._sealer.unseal(s.sender, s.round_id, s.sealed))
+        except (AuthError, CodecError) as exc:
+            raise self._error(f"share rejected: {exc}", s) from exc
+        a = r.announce
+        if vec.dtype != a.dtype or len(vec) != a.grid_m:
+            raise self._error(f"share is {vec.dtype}[{len(vec)}], round needs {a.dtype}[{a.grid_m}]", s)
+        r.received[s.sender] = s.sealed
+        r.vectors[s.sender] = vec.array()
+        return self._maybe_aggregate(r)
+
+    def _on_duplicate_share(self, s: Share, now: float) -> list[Output]:
+        r = self._current()
+        if r.received.get(s.sender) == s.sealed:
+            return []
+        raise self._error("share after this node already aggregated", s)
+
+    def _on_result(self, res: Result, now: float) -> list[Output]:
+        r = self._current()
+        if res.members != r.announce.members:
+            raise self._error("result's member list differs from the announce", res)
+        if res.wire_index >= r.announce.grid_m:
+            raise self._error("result index outside the grid", res)
+        r.phase = Phase.DONE
+        return self._advice(r, res)
+
+    def _on_abort(self, ab: Abort, now: float) -> list[Output]:
+        r = self._current()
+        r.phase = Phase.ABORTED
+        return [RoundFailed(ab.round_id, f"aborted by base: {ab.reason}")]
+
+    def _ignore_result(self, res: Result, now: float) -> list[Output]:
+        return []
+
+    # ------------------------------------------------------------ helpers
+    def _current(self) -> _Round:
+        assert self._round is not None
+        return self._round
+
+    def _buffer_share(self, s: Share) -> list[Output]:
+        if s.round_id > self._last_round_id + MAX_ROUNDS_AHEAD:
+            raise self._error("share for a round too far ahead", s)
+        key = (s.round_id, s.sender)
+        if key in self._buffer:
+            if self._buffer[key] == s:
+                return []
+            raise self._error("second, different early share from the same sender", s)
+        if len(self._buffer) >= MAX_BUFFERED:
+            raise self._error("early-share buffer full", s)
+        self._buffer[key] = s
+        return []
+
+    def _drop_buffer_below(self, round_id: int) -> None:
+        for key in [k for k in self._buffer if k[0] < round_id]:
+            del self._buffer[key]
+
+    def _maybe_aggregate(self, r: _Round) -> list[Output]:
+        if r.phase is not Phase.SHARING or set(r.vectors) != r.expected:
+            return []
+        a = r.announce
+        parts = [r.vectors[s] for s in sorted(r.vectors)]
+        if r.kept is not None:
+            parts.append(r.kept)
+        if a.arithmetic is Arithmetic.RING:
+            total: NDArray[np.uint64] | F64 = sharing.recombine(parts) if parts else np.zeros(a.grid_m, np.uint64)
+        else:
+            total = sharing.recombine_real(parts) if parts else np.zeros(a.grid_m)
+        r.phase = Phase.AWAITING_RESULT
+        return [Aggregate(a.round_id, self.node_id, Vector.of(total))]
+
+    def _start(self, r: _Round) -> list[Output]:
+        return []
+
+    def _advice(self, r: _Round, res: Result) -> list[Output]:
+        return []
+
+
+_Handler = Callable[[_Participant, Message, float], list[Output]]
+_TABLE: dict[tuple[Phase, Kind], _Handler] = {
+    (Phase.SHARING, Kind.SHARE): _Participant._on_share,  # type: ignore[dict-item]
+    (Phase.AWAITING_RESULT, Kind.SHARE): _Participant._on_duplicate_share,  # type: ignore[dict-item]
+    (Phase.DONE, Kind.SHARE): _Participant._on_duplicate_share,  # type: ignore[dict-item]
+    (Phase.AWAITING_RESULT, Kind.RESULT): _Participant._on_result,  # type: ignore[dict-item]
+    (Phase.DONE, Kind.RESULT): _Participant._ignore_result,  # type: ignore[dict-item]
+    (Phase.SHARING, Kind.ABORT): _Participant._on_abort,  # type: ignore[dict-item]
+    (Phase.AWAITING_RESULT, Kind.ABORT): _Participant._on_abort,  # type: ignore[dict-item]
+    (Phase.IDLE, Kind.RESULT): _Participant._ignore_result,  # type: ignore[dict-item]
+    (Phase.IDLE, Kind.ABORT): _Participant._ignore_result,  # type: ignore[dict-item]
+    (Phase.ABORTED, Kind.ABORT): _Participant._ignore_result,  # type: ignore[dict-item]
+}
+"""Legal (phase, kind) pairs for the current round; any other pair raises."""
+
+
+class VehicleMachine(_Participant):
+    """A member vehicle. ``cost`` maps grid speeds (km/h) to its private cost.
+
+    ``draw`` supplies uniform ring elements (a CSPRNG in production); ``real_rng`` is only used
+    by the paper's real-valued splitting; ``group_secret`` enables the group masks.
+    """
+
+    def __init__(
+        self,
+        node_id: str,
+        base_id: str,
+        cost: CostFn,
+        sealer: Sealer,
+        draw: sharing.RingRandom,
+        *,
+        group_secret: bytes | None = None,
+        real_rng: np.random.Generator | None = None,
+    ) -> None:
+        super().__init__(node_id, base_id, sealer)
+        self._cost = cost
+        self._draw = draw
+        self._group_secret = group_secret
+        self._real_rng = real_rng
+
+    def _start(self, r: _Round) -> list[Output]:
+        a = r.announce
+        speeds = np.linspace(a.grid_lo_kmh, a.grid_hi_kmh, a.grid_m)
+        values = np.asarray(self._cost(speeds), dtype=np.float64)
+        if values.shape != speeds.shape or not np.all(np.isfinite(values)):
+            raise LocalProtocolError("cost model returned a malformed vector", round_id=a.round_id,
+                                     sender=self.node_id, phase=r.phase.value)  # fmt: skip
+        if float(np.max(np.abs(values))) > a.cost_bound:
+            raise LocalProtocolError(
+                f"cost {float(np.max(np.abs(values))):.6g} exceeds the round's bound {a.cost_bound:.6g}",
+                round_id=a.round_id, sender=self.node_id, phase=r.phase.value,
+            )  # fmt: skip
+        r.mask = round_mask(a, self._group_secret)
+        masked = r.mask.apply(values)
+        outs = a.out_of(self.node_id)
+        k = len(outs) + 1
+        shares: list[NDArray[np.uint64]] | list[F64]
+        if a.arithmetic is Arithmetic.RING:
+            fixed = ring.FixedPoint(a.frac_bits)
+            ring.check_capacity(fixed, max_abs_value=mask_bound(a), parties=len(a.contributors))
+            shares = sharing.split(fixed.encode(masked), k, self._draw)
+        else:
+            if self._real_rng is None:
+                raise LocalProtocolError("real-valued splitting needs real_rng", round_id=a.round_id,
+                                         sender=self.node_id, phase=r.phase.value)  # fmt: skip
+            shares = sharing.split_real(masked, k, self._real_rng)
+        r.kept = shares[0]
+        out: list[Output] = []
+        for recipient, share in zip(outs, shares[1:], strict=True):
+            sealed = self._sealer.seal(recipient, a.round_id, codec.encode_vector(Vector.of(share)))
+            out.append(Share(a.round_id, self.node_id, recipient, sealed))
+        return out
+
+    def _advice(self, r: _Round, res: Result) -> list[Output]:
+        assert r.mask is not None
+        a = r.announce
+        index = r.mask.grid_index(res.wire_index)
+        speed = float(np.linspace(a.grid_lo_kmh, a.grid_hi_kmh, a.grid_m)[index])
+        return [Advice(a.round_id, speed, index)]
+
+
+class DummyMachine(_Participant):
+    """The base station's dummy vehicle: out-neighbour of members that have none.
+
+    It holds no secret (contributes zero) and never sees a result's meaning.
+    """
+
