@@ -23,7 +23,7 @@ from .errors import ConfigError, LocalProtocolError, RemoteProtocolError
 from .events import Decided, Output, Phase, RoundFailed
 from .graph import Digraph
 from .grid import SpeedGrid
-from .messages import Abort, Aggregate, Announce, Arithmetic, MaskMode, Message, Result, kind_of
+from .messages import Abort, Aggregate, Announce, AnyVec, Arithmetic, MaskMode, Message, Result, kind_of
 from .vehicle import mask_bound
 
 
@@ -59,7 +59,7 @@ class _Collect:
     phase: Phase
     deadline: float
     started: float
-    sums: dict[str, NDArray[np.uint64] | NDArray[np.float64]] = field(default_factory=dict)
+    sums: dict[str, AnyVec] = field(default_factory=dict)
 
 
 class BaseStationMachine:
@@ -141,7 +141,9 @@ class BaseStationMachine:
         if r is None or message.round_id != r.announce.round_id:
             raise error("aggregate for a round that is not the current one")
         if r.phase is not Phase.COLLECTING:
-            if r.sums.get(message.sender) is not None and np.array_equal(r.sums[message.sender], message.vector.array()):
+            if r.sums.get(message.sender) is not None and np.array_equal(
+                r.sums[message.sender], message.vector.array()
+            ):
                 return []
             raise error("aggregate after the round ended")
         a = r.announce
@@ -174,12 +176,17 @@ class BaseStationMachine:
             return self._abort(f"deadline passed; missing {', '.join(missing[:5])}")
         return []
 
+    def snapshot(self) -> tuple[object, ...]:
+        """A summary of the state (phase, round, who has reported); tests use it."""
+        r = self._round
+        return (self.phase, self._next_round, () if r is None else tuple(sorted(r.sums)))
+
     def missing(self) -> tuple[str, ...]:
         r = self._round
         return () if r is None else tuple(sorted(set(r.announce.contributors) - set(r.sums)))
 
     @staticmethod
-    def _total(r: _Collect) -> NDArray[np.uint64] | NDArray[np.float64]:
+    def _total(r: _Collect) -> AnyVec:
         parts = [r.sums[c] for c in sorted(r.sums)]
         if r.announce.arithmetic is Arithmetic.RING:
             total = np.zeros(r.announce.grid_m, dtype=np.uint64)

@@ -197,7 +197,7 @@ def decode_body(kind: Kind, body: bytes) -> Message:
         dummy = m["dummy"]
         if dummy is not None and type(dummy) is not str:
             raise CodecError(f"{what}.dummy: expected str or nil")
-        return _build(
+        return _build(  # type: ignore[no-any-return]
             Announce, what, round_id=r, zone=_typed(m, "z", str, what), base=_typed(m, "base", str, what),
             members=_str_list(m, "mem", what), graph=tuple(graph), dummy=dummy,
             grid_lo_kmh=_typed(m, "lo", float, what), grid_hi_kmh=_typed(m, "hi", float, what),
@@ -206,7 +206,7 @@ def decode_body(kind: Kind, body: bytes) -> Message:
             affine_a=_typed(m, "a", float, what), affine_b=_typed(m, "b", float, what),
             timeout_s=_typed(m, "to", float, what), epoch=_typed(m, "ep", int, what),
             cost_bound=_typed(m, "cb", float, what),
-        )  # type: ignore[no-any-return]  # fmt: skip
+        )  # fmt: skip
     if kind is Kind.SHARE:
         return _build(  # type: ignore[no-any-return]
             Share, what, round_id=r, sender=_typed(m, "from", str, what),

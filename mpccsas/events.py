@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 from typing import Protocol
 
 from .messages import Message
 
 
-class Phase(str, Enum):
+class Phase(StrEnum):
     IDLE = "idle"
     """No round, or a round we are not a member of."""
     SHARING = "sharing"

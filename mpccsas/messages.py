@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -24,12 +25,15 @@ DTYPE_RING = "<u8"
 DTYPE_REAL = "<f8"
 DTYPES = (DTYPE_RING, DTYPE_REAL)
 
+AnyVec = NDArray[Any]
+"""A ring (uint64) or real (float64) vector; which one is fixed by the round's arithmetic."""
+
 MAX_ID_LEN = 64
 MAX_MEMBERS = 4096
 MAX_GRID = 100_000
 
 
-class Kind(str, Enum):
+class Kind(StrEnum):
     ANNOUNCE = "announce"
     SHARE = "share"
     AGGREGATE = "aggregate"
@@ -37,14 +41,14 @@ class Kind(str, Enum):
     ABORT = "abort"
 
 
-class Arithmetic(str, Enum):
+class Arithmetic(StrEnum):
     RING = "ring"
     """Shares in Z_2^64: a single share is uniform (the default)."""
     REAL = "real"
     """The paper's real-valued splitting, for reproducing its figures only."""
 
 
-class MaskMode(str, Enum):
+class MaskMode(StrEnum):
     AFFINE = "affine"
     """The announce's public (a, b): the paper's g(x) = a x + b."""
     GROUP = "group"
@@ -80,7 +84,7 @@ class Vector:
         return len(self.data) // 8
 
     @classmethod
-    def of(cls, array: NDArray[np.uint64] | NDArray[np.float64]) -> Vector:
+    def of(cls, array: AnyVec) -> Vector:
         arr = np.asarray(array)
         if arr.dtype == np.uint64:
             return cls(DTYPE_RING, arr.astype("<u8", copy=False).tobytes())
@@ -88,7 +92,7 @@ class Vector:
             return cls(DTYPE_REAL, arr.astype("<f8", copy=False).tobytes())
         raise ValueError(f"only uint64 and float64 vectors travel, got {arr.dtype}")
 
-    def array(self) -> NDArray[np.uint64] | NDArray[np.float64]:
+    def array(self) -> AnyVec:
         """A read-only view of the data (np.frombuffer; never pickle)."""
         return np.frombuffer(self.data, dtype=self.dtype)
 

@@ -96,4 +96,5 @@ def recombine_real(shares: Sequence[F64]) -> F64:
     """Add real-valued parts."""
     if not shares:
         raise ConfigError("recombine needs at least one share")
-    return np.sum(np.stack([np.asarray(s, dtype=np.float64) for s in shares]), axis=0)
+    total: F64 = np.sum(np.stack([np.asarray(s, dtype=np.float64) for s in shares]), axis=0)
+    return total

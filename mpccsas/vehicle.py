@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -27,6 +28,7 @@ from .messages import (
     Abort,
     Aggregate,
     Announce,
+    AnyVec,
     Arithmetic,
     Kind,
     MaskMode,
@@ -71,10 +73,11 @@ class _Round:
     phase: Phase
     deadline: float
     expected: frozenset[str]
-    kept: NDArray[np.uint64] | F64 | None = None
+    kept: AnyVec | None = None
     received: dict[str, bytes] = field(default_factory=dict)  # sender -> sealed (for dup checks)
-    vectors: dict[str, NDArray[np.uint64] | F64] = field(default_factory=dict)
+    vectors: dict[str, AnyVec] = field(default_factory=dict)
     mask: masks.Mask | None = None
+    ended_by: Message | None = None
 
 
 class _Participant:
@@ -193,15 +196,30 @@ class _Participant:
         if res.wire_index >= r.announce.grid_m:
             raise self._error("result index outside the grid", res)
         r.phase = Phase.DONE
+        r.ended_by = res
         return self._advice(r, res)
 
     def _on_abort(self, ab: Abort, now: float) -> list[Output]:
         r = self._current()
         r.phase = Phase.ABORTED
+        r.ended_by = ab
         return [RoundFailed(ab.round_id, f"aborted by base: {ab.reason}")]
 
-    def _ignore_result(self, res: Result, now: float) -> list[Output]:
+    def _on_repeat(self, msg: Message, now: float) -> list[Output]:
+        """A result or abort after the round ended: only an exact repeat is harmless."""
+        if self._current().ended_by == msg:
+            return []
+        raise self._error(f"{kind_of(msg).value} conflicts with how the round ended", msg)
+
+    def _on_observed(self, msg: Message, now: float) -> list[Output]:
+        """The end of a round we only observed (not a member): nothing to do."""
         return []
+
+    def snapshot(self) -> tuple[object, ...]:
+        """A summary of the state (phase, round, progress, buffer); tests use it."""
+        r = self._round
+        progress = () if r is None else (r.announce.round_id, r.phase, tuple(sorted(r.vectors)))
+        return (self.phase, self._last_round_id, progress, tuple(sorted(self._buffer)))
 
     # ------------------------------------------------------------ helpers
     def _current(self) -> _Round:
@@ -233,7 +251,7 @@ class _Participant:
         if r.kept is not None:
             parts.append(r.kept)
         if a.arithmetic is Arithmetic.RING:
-            total: NDArray[np.uint64] | F64 = sharing.recombine(parts) if parts else np.zeros(a.grid_m, np.uint64)
+            total: AnyVec = sharing.recombine(parts) if parts else np.zeros(a.grid_m, np.uint64)
         else:
             total = sharing.recombine_real(parts) if parts else np.zeros(a.grid_m)
         r.phase = Phase.AWAITING_RESULT
@@ -246,18 +264,19 @@ class _Participant:
         return []
 
 
-_Handler = Callable[[_Participant, Message, float], list[Output]]
+# Any: each handler takes the one message kind its table entry is keyed by.
+_Handler = Callable[[_Participant, Any, float], list[Output]]
 _TABLE: dict[tuple[Phase, Kind], _Handler] = {
-    (Phase.SHARING, Kind.SHARE): _Participant._on_share,  # type: ignore[dict-item]
-    (Phase.AWAITING_RESULT, Kind.SHARE): _Participant._on_duplicate_share,  # type: ignore[dict-item]
-    (Phase.DONE, Kind.SHARE): _Participant._on_duplicate_share,  # type: ignore[dict-item]
-    (Phase.AWAITING_RESULT, Kind.RESULT): _Participant._on_result,  # type: ignore[dict-item]
-    (Phase.DONE, Kind.RESULT): _Participant._ignore_result,  # type: ignore[dict-item]
-    (Phase.SHARING, Kind.ABORT): _Participant._on_abort,  # type: ignore[dict-item]
-    (Phase.AWAITING_RESULT, Kind.ABORT): _Participant._on_abort,  # type: ignore[dict-item]
-    (Phase.IDLE, Kind.RESULT): _Participant._ignore_result,  # type: ignore[dict-item]
-    (Phase.IDLE, Kind.ABORT): _Participant._ignore_result,  # type: ignore[dict-item]
-    (Phase.ABORTED, Kind.ABORT): _Participant._ignore_result,  # type: ignore[dict-item]
+    (Phase.SHARING, Kind.SHARE): _Participant._on_share,
+    (Phase.AWAITING_RESULT, Kind.SHARE): _Participant._on_duplicate_share,
+    (Phase.DONE, Kind.SHARE): _Participant._on_duplicate_share,
+    (Phase.AWAITING_RESULT, Kind.RESULT): _Participant._on_result,
+    (Phase.DONE, Kind.RESULT): _Participant._on_repeat,
+    (Phase.SHARING, Kind.ABORT): _Participant._on_abort,
+    (Phase.AWAITING_RESULT, Kind.ABORT): _Participant._on_abort,
+    (Phase.IDLE, Kind.RESULT): _Participant._on_observed,
+    (Phase.IDLE, Kind.ABORT): _Participant._on_observed,
+    (Phase.ABORTED, Kind.ABORT): _Participant._on_repeat,
 }
 """Legal (phase, kind) pairs for the current round; any other pair raises."""
 
@@ -302,7 +321,7 @@ class VehicleMachine(_Participant):
         masked = r.mask.apply(values)
         outs = a.out_of(self.node_id)
         k = len(outs) + 1
-        shares: list[NDArray[np.uint64]] | list[F64]
+        shares: list[AnyVec]
         if a.arithmetic is Arithmetic.RING:
             fixed = ring.FixedPoint(a.frac_bits)
             ring.check_capacity(fixed, max_abs_value=mask_bound(a), parties=len(a.contributors))
@@ -332,4 +351,3 @@ class DummyMachine(_Participant):
 
     It holds no secret (contributes zero) and never sees a result's meaning.
     """
-

@@ -1,0 +1,172 @@
+"""The codec rejects anything malformed; authentication rejects forgeries and replays."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from mpccsas import codec
+from mpccsas.auth import Identity, KeyDirectory, Keyring
+from mpccsas.errors import AuthError, CodecError
+from mpccsas.messages import (
+    Abort,
+    Aggregate,
+    Announce,
+    Arithmetic,
+    Kind,
+    MaskMode,
+    Message,
+    Result,
+    Share,
+    Vector,
+)
+
+
+def announce(**over: object) -> Announce:
+    fields: dict[str, object] = dict(
+        round_id=3, zone="z", base="base", members=("a", "b"), graph=(("a", ("b",)), ("b", ("a",))),
+        dummy=None, grid_lo_kmh=5.0, grid_hi_kmh=140.0, grid_m=10, arithmetic=Arithmetic.RING,
+        frac_bits=16, mask=MaskMode.AFFINE, affine_a=2.0, affine_b=10.0, timeout_s=1.0, epoch=0,
+        cost_bound=1e6,
+    )  # fmt: skip
+    fields.update(over)
+    return Announce(**fields)  # type: ignore[arg-type]
+
+
+SAMPLES: list[Message] = [
+    announce(),
+    Share(3, "a", "b", b"\x01" * 40),
+    Aggregate(3, "a", Vector.of(np.arange(10, dtype=np.uint64))),
+    Aggregate(3, "a", Vector.of(np.linspace(0, 1, 10))),
+    Result(3, 4, ("a", "b")),
+    Abort(3, "member left"),
+]
+
+
+@pytest.mark.parametrize("msg", SAMPLES, ids=lambda m: type(m).__name__)
+def test_round_trip(msg: Message) -> None:
+    env, back = codec.decode_message(codec.encode_message(msg, "a"))
+    assert back == msg and env.sender == "a"
+
+
+def _body(msg: Message) -> dict[str, object]:
+    return msgpack.unpackb(codec.encode_body(msg))  # type: ignore[no-any-return]
+
+
+def _frame(kind: str, body: dict[str, object], version: int = 1) -> bytes:
+    return msgpack.packb({"v": version, "k": kind, "f": "a", "b": msgpack.packb(body), "s": b""})  # type: ignore[no-any-return]
+
+
+def test_rejects_wrong_version() -> None:
+    with pytest.raises(CodecError, match="version"):
+        codec.decode_message(_frame("result", _body(SAMPLES[4]), version=2))
+
+
+def test_rejects_unknown_kind_and_garbage() -> None:
+    with pytest.raises(CodecError):
+        codec.decode_message(_frame("hello", {}))
+    for junk in (b"", b"\xc1", b"\x93\x01\x02", b"not msgpack at all", codec.encode_message(SAMPLES[0], "a")[:-3]):
+        with pytest.raises(CodecError):
+            codec.decode_message(junk)
+
+
+@pytest.mark.parametrize("msg", SAMPLES, ids=lambda m: type(m).__name__)
+def test_rejects_missing_and_extra_keys(msg: Message) -> None:
+    body = _body(msg)
+    kind = codec.decode_envelope(codec.encode_message(msg, "a")).kind.value
+    for key in body:
+        short = {k: v for k, v in body.items() if k != key}
+        with pytest.raises(CodecError, match="missing"):
+            codec.decode_message(_frame(kind, short))
+    with pytest.raises(CodecError, match="unexpected"):
+        codec.decode_message(_frame(kind, {**body, "zz": 1}))
+
+
+def test_rejects_bool_for_int_and_int_for_float() -> None:
+    body = _body(SAMPLES[4])
+    with pytest.raises(CodecError, match="expected int"):
+        codec.decode_message(_frame("result", {**body, "r": True}))
+    a = _body(SAMPLES[0])
+    with pytest.raises(CodecError, match="expected float"):
+        codec.decode_message(_frame("announce", {**a, "lo": 5}))
+    with pytest.raises(CodecError, match="expected int"):
+        codec.decode_message(_frame("announce", {**a, "m": 10.0}))
+
+
+def test_rejects_wrong_dtype_and_length() -> None:
+    body = _body(SAMPLES[2])
+    vec = dict(body["vec"])  # type: ignore[call-overload]
+    with pytest.raises(CodecError, match="dtype"):
+        codec.decode_message(_frame("aggregate", {**body, "vec": {**vec, "dt": "<i8"}}))
+    with pytest.raises(CodecError, match="length"):
+        codec.decode_message(_frame("aggregate", {**body, "vec": {**vec, "n": 11}}))
+    with pytest.raises(CodecError, match="length"):
+        codec.decode_message(_frame("aggregate", {**body, "vec": {**vec, "d": vec["d"][:-1]}}))
+
+
+def test_rejects_semantically_invalid_announce() -> None:
+    a = _body(SAMPLES[0])
+    with pytest.raises(CodecError, match="out-degree 0"):
+        codec.decode_message(_frame("announce", {**a, "g": {"a": ["b"], "b": []}}))
+    with pytest.raises(CodecError, match=r"a > 0"):
+        codec.decode_message(_frame("announce", {**a, "a": -1.0}))
+
+
+@given(st.binary(max_size=200))
+def test_arbitrary_bytes_never_raise_anything_but_codec_error(data: bytes) -> None:
+    with contextlib.suppress(CodecError):
+        codec.decode_message(data)
+
+
+def _keyrings() -> dict[str, Keyring]:
+    d = KeyDirectory()
+    ids = {n: Identity.generate(n) for n in ("a", "b", "base")}
+    for n, i in ids.items():
+        d.add(n, i.public_key)
+    return {n: Keyring(i, d) for n, i in ids.items()}
+
+
+def test_signatures_and_sealing() -> None:
+    k = _keyrings()
+    agg = SAMPLES[2]
+    sender, back = k["base"].unpack(k["a"].pack(agg))
+    assert sender == "a" and back == agg
+    # a flipped byte in the body breaks the signature
+    env = codec.decode_envelope(k["a"].pack(agg))
+    forged = codec.encode_envelope(env.kind, env.sender, env.body[:-1] + bytes([env.body[-1] ^ 1]), env.signature)
+    with pytest.raises(AuthError, match="bad signature"):
+        k["base"].unpack(forged)
+    # b cannot speak for a
+    impostor = codec.encode_envelope(Kind.AGGREGATE, "b", env.body, k["b"].identity.sign(env.body))
+    with pytest.raises(AuthError, match="body sender"):
+        k["base"].unpack(impostor)
+    # unknown signer
+    stranger = Keyring(Identity.generate("zed"), KeyDirectory())
+    with pytest.raises(AuthError, match="unknown"):
+        k["base"].unpack(stranger.pack(dataclasses.replace(agg, sender="zed")))
+
+
+def test_sealed_share_opens_only_for_recipient_and_round() -> None:
+    k = _keyrings()
+    sealed = k["a"].seal("b", 7, b"secret vector")
+    assert b"secret vector" not in sealed
+    assert k["b"].unseal("a", 7, sealed) == b"secret vector"
+    with pytest.raises(AuthError, match="another round"):
+        k["b"].unseal("a", 8, sealed)
+    with pytest.raises(AuthError):
+        k["base"].unseal("a", 7, sealed)  # not the recipient
+    with pytest.raises(AuthError):
+        k["b"].unseal("base", 7, sealed)  # wrong claimed sender
+
+
+def test_key_directory_refuses_key_change() -> None:
+    d = KeyDirectory()
+    d.add("a", Identity.generate("a").public_key)
+    with pytest.raises(AuthError, match="different key"):
+        d.add("a", Identity.generate("a").public_key)

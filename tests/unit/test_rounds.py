@@ -1,0 +1,289 @@
+"""Whole rounds over the fake link, and the (phase, message) matrix of each role machine."""
+
+from __future__ import annotations
+
+import itertools
+from collections import deque
+
+import numpy as np
+import pytest
+
+from mpccsas.basestation import BaseStationMachine, RoundParams
+from mpccsas.emissions import TABLE_I, CallableCost
+from mpccsas.errors import LocalProtocolError, MpccsasError, RemoteProtocolError
+from mpccsas.events import Advice, Phase, RoundFailed
+from mpccsas.fakelink import FakeLink, make_keyrings
+from mpccsas.graph import Digraph
+from mpccsas.grid import SpeedGrid
+from mpccsas.messages import Abort, Aggregate, Announce, Arithmetic, MaskMode, Result, Share, Vector
+from mpccsas.optimum import grid_optimum
+from mpccsas.sharing import numpy_source
+from mpccsas.vehicle import DummyMachine, VehicleMachine
+
+SECRET = bytes(range(32))
+
+
+def build(fleet, params, seed=0, dummy=True, shuffle=True, group_secret=SECRET):  # type: ignore[no-untyped-def]
+    rng = np.random.default_rng(seed)
+    ids = [v for v, _ in fleet]
+    krs = make_keyrings([*ids, "base", "dummy"], rng)
+    parts = {v: VehicleMachine(v, "base", m, krs[v], numpy_source(rng), group_secret=group_secret, real_rng=rng)
+             for v, m in fleet}  # fmt: skip
+    if dummy:
+        parts["dummy"] = DummyMachine("dummy", "base", krs["dummy"])  # type: ignore[assignment]
+    base = BaseStationMachine("base", params, dummy_id="dummy" if dummy else None)
+    return FakeLink(base, krs, parts, shuffle=rng if shuffle else None), base, parts  # type: ignore[arg-type]
+
+
+def random_fleet(rng: np.random.Generator, n: int):  # type: ignore[no-untyped-def]
+    """Arbitrary (non-convex, discontinuous) costs: random step functions plus noise."""
+    fleet = []
+    for i in range(n):
+        knots = np.sort(rng.uniform(5, 140, 4))
+        levels = rng.uniform(50, 500, 5)
+        wiggle = rng.uniform(0, 50)
+        fleet.append((f"v{i}", CallableCost(f"rand{i}", lambda s, k=knots, lv=levels, w=wiggle:
+                                            lv[np.searchsorted(k, s)] + w * np.sin(s / 3.0))))  # fmt: skip
+    return fleet
+
+
+@pytest.mark.parametrize(
+    "arithmetic,mask", [(Arithmetic.RING, MaskMode.AFFINE), (Arithmetic.RING, MaskMode.GROUP),
+                        (Arithmetic.RING, MaskMode.GROUP_PERMUTED), (Arithmetic.REAL, MaskMode.AFFINE)],
+)  # fmt: skip
+@pytest.mark.parametrize("seed", range(5))
+def test_masked_aggregate_argmin_equals_plain_argmin(arithmetic: Arithmetic, mask: MaskMode, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(2, 12))
+    fleet = random_fleet(rng, n)
+    grid = SpeedGrid(5.0, 140.0, int(rng.integers(5, 60)))
+    ids = [v for v, _ in fleet]
+    # a random graph: some members end up as sinks and need the dummy
+    out = {v: [u for u in ids if u != v and rng.random() < 0.3] for v in ids}
+    graph = Digraph.from_edges(ids, out)
+    params = RoundParams(grid=grid, arithmetic=arithmetic, mask=mask, affine_a=3.0, affine_b=-7.0)
+    link, _, _ = build(fleet, params, seed)
+    outcome = link.run_round(ids, graph)
+    want_index, want_speed = grid_optimum([m for _, m in fleet], grid)
+    assert not outcome.rejected and not outcome.failed
+    assert set(outcome.advice) == set(ids)
+    assert {a.grid_index for a in outcome.advice.values()} == {want_index}
+    assert all(a.speed_kmh == pytest.approx(want_speed) for a in outcome.advice.values())
+
+
+def test_paper_case_1_through_the_machines() -> None:
+    fleet = [(f"{t}-1", TABLE_I[t]) for t in TABLE_I]
+    ids = [v for v, _ in fleet]
+    link, base, _ = build(fleet, RoundParams(), dummy=False)
+    outcome = link.run_round(ids, Digraph.ring(ids))
+    assert {round(a.speed_kmh, 2) for a in outcome.advice.values()} == {69.09}
+    curve = base.aggregate_curve()
+    assert curve is not None
+    truth = sum(m(SpeedGrid().speeds()) for _, m in fleet)
+    assert np.allclose(curve, truth, atol=1e-3)
+
+
+def test_group_permuted_mask_hides_the_curve_from_the_base() -> None:
+    fleet = [(f"{t}-1", TABLE_I[t]) for t in TABLE_I]
+    ids = [v for v, _ in fleet]
+    link, base, _ = build(fleet, RoundParams(mask=MaskMode.GROUP_PERMUTED), dummy=False)
+    outcome = link.run_round(ids, Digraph.ring(ids))
+    assert outcome.decided is not None and outcome.decided.wire_index != 47  # permuted position
+    assert {a.grid_index for a in outcome.advice.values()} == {47}
+    curve = base.aggregate_curve()
+    truth = sum(m(SpeedGrid().speeds()) for _, m in fleet)
+    assert curve is not None and abs(np.corrcoef(curve, truth)[0, 1]) < 0.9
+
+
+def test_group_mask_without_secret_fails_locally() -> None:
+    fleet = [(f"{t}-1", TABLE_I[t]) for t in list(TABLE_I)[:2]]
+    ids = [v for v, _ in fleet]
+    link, base, _ = build(fleet, RoundParams(mask=MaskMode.GROUP), group_secret=None, dummy=False)
+    outcome = link.run_round(ids, Digraph.ring(ids))
+    assert not outcome.advice and outcome.decided is None
+    assert any("group secret" in r.reason for r in outcome.rejected)
+    lone = VehicleMachine(ids[0], "base", TABLE_I["R004"], link.keyrings[ids[0]], numpy_source(np.random.default_rng()))
+    with pytest.raises(LocalProtocolError, match="group secret"):
+        lone.handle(_announce_for(base, ids), 0.0, "base")
+
+
+def test_member_left_aborts_and_rerun_without_it_is_correct() -> None:
+    fleet = [(f"{t}-1", TABLE_I[t]) for t in TABLE_I]
+    ids = [v for v, _ in fleet]
+    link, base, _ = build(fleet, RoundParams())
+    out = base.start_round(ids, Digraph.ring(ids), 0.0)
+    aborted = base.member_left("R004-1", 0.1)
+    assert isinstance(aborted[0], Abort) and isinstance(aborted[1], RoundFailed)
+    assert base.phase is Phase.ABORTED and out
+    rest = ids[1:]
+    outcome = link.run_round(rest, Digraph.ring(rest), 0.2)
+    want = grid_optimum([m for v, m in fleet if v in rest], SpeedGrid())[0]
+    assert {a.grid_index for a in outcome.advice.values()} == {want}
+    assert set(outcome.advice) == set(rest)
+
+
+def test_deadlines_abort_on_both_sides() -> None:
+    fleet = [("a", TABLE_I["R004"]), ("b", TABLE_I["R005"])]
+    _, base, parts = build(fleet, RoundParams(timeout_s=1.0), dummy=False)
+    [announce] = base.start_round(["a", "b"], Digraph.ring(["a", "b"]), 10.0)
+    assert isinstance(announce, Announce)
+    parts["a"].handle(announce, 10.0, "base")
+    assert parts["a"].tick(10.5) == []
+    assert isinstance(parts["a"].tick(11.5)[0], RoundFailed) and parts["a"].phase is Phase.ABORTED
+    assert base.tick(10.5) == []
+    failed = base.tick(11.01)
+    assert isinstance(failed[0], Abort) and "a, b" in failed[0].reason
+
+
+def _announce_for(base: BaseStationMachine, ids: list[str]) -> Announce:
+    [a] = [m for m in base.start_round(ids, Digraph.ring(ids), 0.0) if isinstance(m, Announce)]
+    return a
+
+
+def test_stale_duplicate_and_foreign_messages() -> None:
+    fleet = [("a", TABLE_I["R004"]), ("b", TABLE_I["R005"])]
+    _, base, parts = build(fleet, RoundParams(), dummy=False)
+    a1 = _announce_for(base, ["a", "b"])
+    va = parts["a"]
+    out = va.handle(a1, 0.0, "base")
+    assert va.handle(a1, 0.0, "base") == []  # exact duplicate ignored
+    a2 = _announce_for(base, ["a", "b"])
+    va.handle(a2, 0.0, "base")
+    with pytest.raises(RemoteProtocolError, match="stale"):
+        va.handle(a1, 0.0, "base")
+    share = next(m for m in out if isinstance(m, Share))
+    parts["b"].handle(a2, 0.0, "base")
+    with pytest.raises(RemoteProtocolError, match="stale"):
+        parts["b"].handle(share, 0.0, "a")
+    with pytest.raises(RemoteProtocolError, match="not from the base"):
+        va.handle(Result(a2.round_id, 0, a2.members), 0.0, "b")
+
+
+def test_early_share_is_buffered_until_its_announce() -> None:
+    fleet = [("a", TABLE_I["R004"]), ("b", TABLE_I["R005"])]
+    _, base, parts = build(fleet, RoundParams(), dummy=False)
+    a = _announce_for(base, ["a", "b"])
+    share_from_a = next(m for m in parts["a"].handle(a, 0.0, "base") if isinstance(m, Share))
+    assert parts["b"].handle(share_from_a, 0.0, "a") == []  # before b saw the announce
+    out_b = parts["b"].handle(a, 0.0, "base")
+    assert any(isinstance(m, Aggregate) for m in out_b)
+
+
+def _drive(machine, phase, a: Announce, krs, *, dummy: bool = False):  # type: ignore[no-untyped-def]
+    """Bring ``machine`` to ``phase`` in round ``a``; return a fresh, valid message of each kind."""
+    me = machine.node_id
+    sender = a.in_of(me)[0]
+    vec = Vector.of(np.zeros(a.grid_m, np.uint64))
+    from mpccsas import codec
+
+    def share() -> Share:
+        return Share(a.round_id, sender, me, krs[sender].seal(me, a.round_id, codec.encode_vector(vec)))
+
+    if phase is not Phase.IDLE:
+        machine.handle(a, 0.0, "base")
+    if phase in (Phase.AWAITING_RESULT, Phase.DONE):
+        machine.handle(share(), 0.0, sender)
+    if phase is Phase.DONE:
+        machine.handle(Result(a.round_id, 1, a.members), 0.0, "base")
+    if phase is Phase.ABORTED:
+        machine.handle(Abort(a.round_id, "x"), 0.0, "base")
+    import dataclasses
+
+    # fresh messages: an announce that conflicts with the current one (or the first one in IDLE)
+    fresh_announce = a if phase is Phase.IDLE else dataclasses.replace(a, epoch=a.epoch + 1)
+    return {
+        "announce": fresh_announce,
+        "share": share(),
+        "aggregate": Aggregate(a.round_id, sender, vec),
+        "result": Result(a.round_id, 2, a.members),
+        "abort": Abort(a.round_id, "y"),
+    }
+
+
+@pytest.mark.parametrize("role", ["vehicle", "dummy"])
+@pytest.mark.parametrize("phase", [Phase.IDLE, Phase.SHARING, Phase.AWAITING_RESULT, Phase.DONE, Phase.ABORTED])
+@pytest.mark.parametrize("kind", ["announce", "share", "aggregate", "result", "abort"])
+def test_participant_phase_message_matrix(role: str, phase: Phase, kind: str) -> None:
+    """Every (phase, message) pair either advances the machine (new phase or output) or raises."""
+    ids = ["a", "b", "c"]
+    rng = np.random.default_rng(1)
+    krs = make_keyrings([*ids, "base", "dummy"], rng)
+    base = BaseStationMachine("base", RoundParams(grid=SpeedGrid(5, 140, 8)), dummy_id="dummy")
+    # a -> b -> c, c is a sink and gets the dummy
+    [a] = [m for m in base.start_round(ids, Digraph.from_edges(ids, {"a": ["b"], "b": ["c"]}), 0.0)
+           if isinstance(m, Announce)]  # fmt: skip
+    machine = (VehicleMachine("b", "base", TABLE_I["R004"], krs["b"], numpy_source(rng)) if role == "vehicle"
+               else DummyMachine("dummy", "base", krs["dummy"]))  # fmt: skip
+    msgs = _drive(machine, phase, a, krs)
+    assert machine.phase is phase
+    before = machine.snapshot()
+    try:
+        out = machine.handle(msgs[kind], 1.0, "base" if kind in ("announce", "result", "abort") else None)
+    except RemoteProtocolError:
+        return
+    assert out or machine.snapshot() != before, f"{kind} in {phase} neither advanced nor raised"
+
+
+@pytest.mark.parametrize("phase", [Phase.IDLE, Phase.COLLECTING, Phase.DONE, Phase.ABORTED])
+@pytest.mark.parametrize("kind", ["announce", "share", "aggregate", "result", "abort"])
+def test_base_phase_message_matrix(phase: Phase, kind: str) -> None:
+    ids = ["a", "b"]
+    base = BaseStationMachine("base", RoundParams(grid=SpeedGrid(5, 140, 8)))
+    vec = Vector.of(np.zeros(8, np.uint64))
+    a = None
+    if phase is not Phase.IDLE:
+        a = _announce_for(base, ids)
+    if phase is Phase.DONE:
+        base.handle(Aggregate(a.round_id, "a", vec), 0.0, "a")  # type: ignore[union-attr]
+        base.handle(Aggregate(a.round_id, "b", vec), 0.0, "b")  # type: ignore[union-attr]
+    if phase is Phase.ABORTED:
+        base.member_left("a", 0.0)
+    assert base.phase is phase
+    rid = a.round_id if a else 1
+    fresh = {
+        "announce": a or _announce_for(BaseStationMachine("base", RoundParams()), ids),
+        "share": Share(rid, "a", "base", b"x"),
+        "aggregate": Aggregate(rid, "a", Vector.of(np.ones(8, np.uint64))),
+        "result": Result(rid, 0, tuple(ids)),
+        "abort": Abort(rid, "x"),
+    }
+    before = base.snapshot()
+    try:
+        out = base.handle(fresh[kind], 1.0, "a")  # type: ignore[arg-type]
+    except RemoteProtocolError:
+        return
+    assert out or base.snapshot() != before
+
+
+class LossyQueue(deque):  # type: ignore[type-arg]
+    """Loses the n-th message posted."""
+
+    def __init__(self, lose: int) -> None:
+        super().__init__()
+        self.lose, self.posted = lose, 0
+
+    def append(self, item: object) -> None:
+        self.posted += 1
+        if self.posted != self.lose + 1:
+            super().append(item)
+
+
+def test_a_round_never_yields_a_wrong_answer_under_message_loss() -> None:
+    """Drop any one message: the round must fail (abort/timeout), never advise wrongly."""
+    fleet = [(f"{t}-1", TABLE_I[t]) for t in TABLE_I]
+    ids = [v for v, _ in fleet]
+    want = grid_optimum([m for _, m in fleet], SpeedGrid())[0]
+    for drop in itertools.islice(itertools.count(), 0, 40, 3):
+        link, base, _ = build(fleet, RoundParams(), seed=drop, dummy=False, shuffle=False)
+        link._queue = LossyQueue(drop)  # type: ignore[assignment]
+        outcome = link.run_round(ids, Digraph.ring(ids))
+        for adv in outcome.advice.values():
+            assert isinstance(adv, Advice) and adv.grid_index == want
+        if outcome.decided is None:
+            assert base.tick(100.0), "an incomplete round must abort at its deadline"
+
+
+def test_capacity_is_checked_before_announcing() -> None:
+    base = BaseStationMachine("base", RoundParams(frac_bits=40, cost_bound=1e9))
+    with pytest.raises(MpccsasError, match="overflow"):
+        base.start_round(["a", "b"], Digraph.ring(["a", "b"]), 0.0)
