@@ -84,6 +84,10 @@ class BaseStationMachine:
     def started_at(self) -> float | None:
         return None if self._round is None else self._round.started
 
+    @property
+    def next_round_id(self) -> int:
+        return self._next_round
+
     def in_progress(self) -> bool:
         return self._round is not None and self._round.phase is Phase.COLLECTING
 

@@ -11,6 +11,7 @@ Round flow: Announce (base -> all), Share (vehicle -> out-neighbour, sealed), Ag
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any
@@ -57,9 +58,17 @@ class MaskMode(StrEnum):
     """As GROUP, plus a secret permutation of the grid positions."""
 
 
+# Ids become key-expression chunks (mpccsas/<zone>/share/<id>): no '/', '*', '$', '?', '#'.
+ID_PATTERN = re.compile(rf"[A-Za-z0-9_.\-]{{1,{MAX_ID_LEN}}}")
+
+
+def valid_id(value: object) -> bool:
+    return isinstance(value, str) and ID_PATTERN.fullmatch(value) is not None
+
+
 def _check_id(what: str, value: str) -> None:
-    if not isinstance(value, str) or not 0 < len(value) <= MAX_ID_LEN:
-        raise ValueError(f"{what} must be a non-empty str of at most {MAX_ID_LEN} chars, got {value!r}")
+    if not valid_id(value):
+        raise ValueError(f"{what} must be 1..{MAX_ID_LEN} chars of [A-Za-z0-9_.-], got {value!r}")
 
 
 def _check_round(value: int) -> None:
@@ -230,6 +239,7 @@ class Abort:
 
 
 Message = Announce | Share | Aggregate | Result | Abort
+MESSAGE_TYPES = (Announce, Share, Aggregate, Result, Abort)
 
 KIND_OF: dict[type, Kind] = {
     Announce: Kind.ANNOUNCE,

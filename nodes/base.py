@@ -1,0 +1,203 @@
+"""`mpccsas base`: a zone's base station node.
+
+Membership comes from liveliness tokens (``mpccsas/<zone>/member/*``): a vehicle whose token
+appears (and whose certificate verifies) joins the next round; one whose token disappears
+mid-round makes the round abort and re-run without it. Rounds run every ``period_s`` and at once
+after a membership change; each carries the graph snapshot it uses. After every round the base
+publishes a signed report on ``mpccsas/<zone>/report``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mpccsas.basestation import BaseStationMachine
+from mpccsas.errors import ConfigError, MpccsasError
+from mpccsas.events import Decided, Output, RoundFailed
+from mpccsas.graph import Digraph
+from mpccsas.messages import MESSAGE_TYPES, Announce, valid_id
+
+from . import lifecycle, reports, topics, zconfig
+from .keys import load
+from .runtime import Item, NodeRuntime, run_loop
+from .zone_config import GraphConfig, ZoneConfig
+from .zone_config import load as load_zone
+
+DEFAULT_DUMMY = "dummy"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    zconfig.add_zenoh_arguments(parser, listen=False, default_connect=[zconfig.DEFAULT_ROUTER_ENDPOINT])
+    parser.add_argument("--config", type=Path, required=True, help="zone TOML ([zone], [round], [graph])")
+    parser.add_argument("--key", type=Path, required=True, help="the base station's key file")
+    parser.add_argument("--dummy-id", default=DEFAULT_DUMMY, help="id of the dummy vehicle node (default dummy)")
+    parser.add_argument("--period", type=float, default=None, help="seconds between rounds (default: config)")
+    parser.add_argument("--min-members", type=int, default=1, help="members needed before the first round")
+    parser.add_argument("--log-level", default="INFO", help="log level of this node (default INFO)")
+
+
+def build_graph(members: list[str], cfg: GraphConfig, round_hint: int, bridge: dict[str, list[str]] | None) -> Digraph:
+    """The graph snapshot a round uses over ``members`` (sorted ids)."""
+    n = len(members)
+    if cfg.topology == "ring":
+        return Digraph.ring(members)
+    if cfg.topology == "complete":
+        return Digraph.from_edges(members, {v: [u for u in members if u != v] for v in members})
+    if cfg.topology == "random-out":
+        rng = np.random.default_rng([cfg.seed, round_hint])
+        k = min(cfg.out_degree, n - 1)
+        out = {v: list(rng.choice([u for u in members if u != v], size=k, replace=False)) if k else [] for v in members}
+        return Digraph.from_edges(members, out)
+    # bridge: the V2V graph the SUMO bridge published, restricted to the members
+    known = set(members)
+    out = {v: [u for u in (bridge or {}).get(v, []) if u in known] for v in members}
+    return Digraph.from_edges(members, out)
+
+
+@dataclass(slots=True)
+class _Timing:
+    announce_wall: float = 0.0
+    epoch: int = 0
+
+
+@dataclass(slots=True)
+class BaseNode:
+    rt: NodeRuntime
+    machine: BaseStationMachine
+    zone: ZoneConfig
+    period_s: float
+    min_members: int
+    dummy_id: str
+    members: set[str] = field(default_factory=set)
+    next_round_at: float = 0.0
+    started: bool = False
+    bridge_graph: dict[str, list[str]] | None = None
+    bridge_epoch: int = 0
+    timing: _Timing = field(default_factory=_Timing)
+
+    def on_item(self, item: Item) -> None:
+        if item.tag == "member":
+            self._on_member(topics.last_chunk(item.key), joined=item.kind == "put")
+        elif item.tag == "aggregate":
+            decoded = self.rt.decode(item)
+            if decoded is not None:
+                sender, message = decoded
+                try:
+                    self._emit(self.machine.handle(message, time.monotonic(), sender))
+                except MpccsasError as exc:
+                    self.rt.reject(str(exc))
+        elif item.tag == "graph":
+            self._on_graph(item)
+
+    def _on_member(self, node_id: str, *, joined: bool) -> None:
+        if not valid_id(node_id):
+            self.rt.reject(f"member token with invalid id {node_id!r}")
+            return
+        if joined:
+            if self.rt.ensure_keys([node_id]):
+                self.rt.reject(f"member {node_id}: no valid certificate; not admitted")
+                return
+            self.members.add(node_id)
+            self.rt.log.info("member %s joined (%d members)", node_id, len(self.members))
+        else:
+            self.members.discard(node_id)
+            self.rt.forget(node_id)
+            self.rt.log.info("member %s left (%d members)", node_id, len(self.members))
+            self._emit(self.machine.member_left(node_id, time.monotonic()))
+        self.next_round_at = time.monotonic()  # membership changed: a round at once
+
+    def _on_graph(self, item: Item) -> None:
+        """A V2V graph snapshot from the bridge, signed by a CA-certified node."""
+        try:
+            claimed, _ = reports.unpack(item.payload)
+            self.rt.ensure_keys([claimed])
+            _, body = reports.unpack(item.payload, self.rt.directory)
+            out, epoch = body["out"], body["epoch"]
+            if type(epoch) is not int or type(out) is not dict:
+                raise ConfigError("graph: 'epoch' must be an int and 'out' a map")
+        except (MpccsasError, KeyError) as exc:
+            self.rt.reject(f"graph: {exc}")
+            return
+        self.bridge_graph = {str(k): [str(x) for x in v] for k, v in out.items() if isinstance(v, list)}
+        self.bridge_epoch = epoch
+
+    def on_tick(self) -> float:
+        now = time.monotonic()
+        self._emit(self.machine.tick(now))
+        if self.machine.in_progress():
+            return 0.02
+        if not self.started and len(self.members) < self.min_members:
+            return 0.1
+        if now >= self.next_round_at and self.members:
+            self._start_round(now)
+            return 0.02
+        return max(self.next_round_at - now, 0.0)
+
+    def _start_round(self, now: float) -> None:
+        members = sorted(self.members)
+        rid = self.machine.next_round_id
+        graph = build_graph(members, self.zone.graph, rid, self.bridge_graph)
+        self.started = True
+        self.next_round_at = now + self.period_s
+        try:
+            outputs = self.machine.start_round(members, graph, now, epoch=self.bridge_epoch)
+        except MpccsasError as exc:
+            self.rt.log.error("cannot start a round: %s", exc)
+            return
+        self.timing = _Timing(time.time(), self.bridge_epoch)
+        self._emit(outputs)
+
+    def _emit(self, outputs: list[Output]) -> None:
+        for o in outputs:
+            if isinstance(o, Decided):
+                self._report(o.round_id, "ok", o.members, reason="", wire_index=o.wire_index)
+            elif isinstance(o, RoundFailed):
+                a = self.machine.current
+                members = a.members if a is not None and a.round_id == o.round_id else ()
+                self._report(o.round_id, "aborted", members, reason=o.reason, wire_index=-1)
+                self.next_round_at = time.monotonic()  # re-run with who is still present
+            elif isinstance(o, MESSAGE_TYPES):
+                if isinstance(o, Announce):
+                    self.timing.announce_wall = time.time()
+                self.rt.send(o, self.rt.keys.identity.node_id)
+
+    def _report(self, round_id: int, status: str, members: tuple[str, ...], *, reason: str, wire_index: int) -> None:
+        a = self.machine.current
+        body = {
+            "r": round_id, "status": status, "members": list(members), "reason": reason, "idx": wire_index,
+            "t_announce": self.timing.announce_wall, "t_end": time.time(), "epoch": self.timing.epoch,
+            "M": a.grid_m if a is not None else 0, "dummy": a.dummy if a is not None else None,
+        }  # fmt: skip
+        self.rt.publish(topics.report(self.rt.zone), reports.pack(self.rt.keys.identity, body))
+
+
+def run(args: argparse.Namespace) -> int:
+    log = lifecycle.setup_logging(args.log_level, node="base")
+    lifecycle.install_signal_handlers()
+
+    def body() -> int:
+        zone = load_zone(args.config)
+        keys = load(args.key)
+        if keys.role != "base":
+            raise ConfigError(f"--key: {args.key} is a {keys.role} key, not a base key")
+        if args.period is not None and not args.period > 0:
+            raise ConfigError(f"--period: must be > 0, got {args.period}")
+        config = zconfig.build_config(zconfig.options_from_args(args, mode="client"))
+        with lifecycle.open_session(config) as session:
+            rt = NodeRuntime(session, zone.zone, keys, log)
+            machine = BaseStationMachine(keys.identity.node_id, zone.round, dummy_id=args.dummy_id)
+            node = BaseNode(rt, machine, zone, args.period or zone.period_s, args.min_members, args.dummy_id)
+            rt.subscribe(topics.aggregate(zone.zone), "aggregate")
+            rt.subscribe(topics.graph(zone.zone), "graph")
+            rt.serve_certificate()
+            rt.watch_members()
+            lifecycle.ready("base", id=keys.identity.node_id, zone=zone.zone)
+            run_loop(rt, node.on_item, node.on_tick)
+        return 0
+
+    return lifecycle.run_node(body, log=log)

@@ -1,0 +1,236 @@
+"""`mpccsas fleet`: launch a static fleet (base station, dummy, one process per vehicle)
+against an existing router, run K completed rounds, write fleet.json, stop everything.
+
+Every child is its own process group; :class:`Fleet` stops them all on exit, error or Ctrl-C.
+fleet.json's round records join three sources: the base's signed round report, the advice each
+member adopted (signed by the vehicle), and the payload bytes seen on the wire; the oracle is
+computed here from the configured models, never by the base station.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mpccsas.emissions import CostModel
+from mpccsas.errors import ConfigError
+from mpccsas.optimum import grid_optimum
+
+from . import keys as keyfiles
+from . import lifecycle, zconfig
+from .models import resolve_model
+from .observer import Observer, RoundView
+from .output import console, write_json
+from .procs import Proc, spawn
+from .runtime import NodeRuntime
+from .zone_config import ZoneConfig
+from .zone_config import load as load_zone
+
+BASE_ID = "base"
+DUMMY_ID = "dummy"
+OBSERVER_ID = "launcher"
+READY_TIMEOUT_S = 120.0
+ADVICE_GRACE_S = 2.0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", type=Path, required=True, help="fleet TOML (e.g. configs/paper_case1.toml)")
+    parser.add_argument("--connect", action="append", default=None, metavar="EP",
+                        help=f"router endpoint (default {zconfig.DEFAULT_ROUTER_ENDPOINT})")  # fmt: skip
+    parser.add_argument("--rounds", type=int, default=10, help="completed rounds to run (default 10)")
+    parser.add_argument("--period", type=float, default=None, help="seconds between rounds (default: config)")
+    parser.add_argument("--out", type=Path, default=Path("out/fleet"), help="output folder (default out/fleet)")
+    parser.add_argument("--timeout", type=float, default=None, help="give up after this many seconds")
+    parser.add_argument("--log-level", default="WARNING", help="log level of the launcher and nodes")
+
+
+@dataclass
+class Fleet:
+    """The processes of one zone and the launcher's observer session."""
+
+    zone: ZoneConfig
+    config_path: Path
+    connect: list[str]
+    out: Path
+    period_s: float
+    log_level: str = "WARNING"
+    procs: dict[str, Proc] = field(default_factory=dict)
+    models: dict[str, CostModel] = field(default_factory=dict)
+    model_names: dict[str, str] = field(default_factory=dict)
+    started_counts: dict[str, int] = field(default_factory=lambda: {"vehicles": 0, "base": 0, "dummy": 0})
+
+    def __post_init__(self) -> None:
+        self.provisioner = keyfiles.Provisioner(self.out / "keys")
+        self.logs = self.out / "logs"
+        self.logs.mkdir(parents=True, exist_ok=True)
+
+    # ---------------------------------------------------------------- processes
+    def _common(self, key: Path) -> list[str]:
+        args = ["--key", str(key), "--log-level", self.log_level]
+        for ep in self.connect:
+            args += ["--connect", ep]
+        return args
+
+    def _spawn(self, name: str, argv: list[str]) -> Proc:
+        proc = spawn([sys.executable, "-m", "nodes.cli", *argv], name, stderr_path=self.logs / f"{name}.log")
+        self.procs[name] = proc
+        return proc
+
+    def start_services(self, min_members: int) -> None:
+        dummy_key = self.provisioner.issue(DUMMY_ID, "dummy")
+        base_key = self.provisioner.issue(BASE_ID, "base")
+        self._spawn(
+            DUMMY_ID, ["dummy", *self._common(dummy_key), "--zone", self.zone.zone, "--base-id", BASE_ID]
+        ).wait_ready(READY_TIMEOUT_S)
+        self.started_counts["dummy"] += 1
+        base_args = ["base", *self._common(base_key), "--config", str(self.config_path), "--dummy-id", DUMMY_ID,
+                     "--period", str(self.period_s), "--min-members", str(min_members)]  # fmt: skip
+        self._spawn(BASE_ID, base_args).wait_ready(READY_TIMEOUT_S)
+        self.started_counts["base"] += 1
+
+    def add_vehicle(self, vehicle_id: str, model: str, *, wait: bool = True) -> Proc:
+        """Start one vehicle process (provisioning its key); optionally wait until it is ready."""
+        if vehicle_id in self.procs and self.procs[vehicle_id].returncode is None:
+            raise ConfigError(f"vehicle {vehicle_id} is already running")
+        self.models[vehicle_id] = resolve_model(model)
+        self.model_names[vehicle_id] = model
+        key = self.provisioner.issue(vehicle_id, "vehicle")
+        proc = self._spawn(
+            vehicle_id,
+            ["vehicle", *self._common(key), "--zone", self.zone.zone, "--base-id", BASE_ID, "--model", model],
+        )
+        self.started_counts["vehicles"] += 1
+        if wait:
+            proc.wait_ready(READY_TIMEOUT_S)
+        return proc
+
+    def start_vehicles(self, vehicles: list[tuple[str, str]]) -> None:
+        # Start all at once (they boot in parallel), then wait for each ready line.
+        procs = [self.add_vehicle(v, m, wait=False) for v, m in vehicles]
+        with console.status(f"starting {len(procs)} vehicle processes") as status:
+            for i, proc in enumerate(procs, 1):
+                proc.wait_ready(READY_TIMEOUT_S)
+                status.update(f"vehicle processes ready: {i}/{len(procs)}")
+
+    def kill_vehicle(self, vehicle_id: str) -> None:
+        """SIGKILL a vehicle, as a crash or a car leaving radio range would end it."""
+        self.procs[vehicle_id].kill()
+        self.procs[vehicle_id].wait(10.0)
+
+    def stop(self) -> None:
+        """Stop every process this fleet started (SIGTERM, then SIGKILL). Safe to call twice."""
+        for name, proc in list(self.procs.items()):
+            if name not in (BASE_ID, DUMMY_ID):
+                proc.stop(timeout=5.0)
+        for name in (BASE_ID, DUMMY_ID):
+            if name in self.procs:
+                self.procs[name].stop(timeout=5.0)
+
+    def observer_keys(self) -> keyfiles.NodeKeys:
+        return keyfiles.load(self.provisioner.issue(OBSERVER_ID, "observer"))
+
+    # ---------------------------------------------------------------- records
+    def record(self, view: RoundView) -> dict[str, Any]:
+        """One fleet.json round record."""
+        assert view.report is not None
+        rep = view.report
+        members = list(rep["members"])
+        advised: float | None = None
+        agree = True
+        latency_ms = (rep["t_end"] - rep["t_announce"]) * 1e3
+        if rep["status"] == "ok" and members:
+            speeds = {round(view.advice[m]["speed"], 9) for m in members if m in view.advice}
+            agree = len(speeds) == 1 and set(view.advice) >= set(members)
+            advised = speeds.pop() if len(speeds) == 1 else None
+            times = [view.advice[m]["t"] for m in members if m in view.advice]
+            if times:
+                latency_ms = (max(times) - rep["t_announce"]) * 1e3
+        oracle = None
+        known = [m for m in members if m in self.models]
+        if members and len(known) == len(members):
+            oracle = grid_optimum([self.models[m] for m in members], self.zone.round.grid)[1]
+        return {
+            "round": int(rep["r"]), "members": members, "status": rep["status"], "M": int(rep["M"]),
+            "advised_speed_kmh": advised, "oracle_speed_kmh": oracle, "latency_ms": latency_ms,
+            "bytes": dict(view.bytes), "messages": dict(view.messages), "reason": rep["reason"],
+            "advice_agree": agree, "dummy_used": rep["dummy"] is not None,
+        }  # fmt: skip
+
+
+def collect(
+    fleet: Fleet, observer: Observer, rounds: int, timeout: float, progress: bool = True
+) -> list[dict[str, Any]]:
+    """Observe until ``rounds`` ok rounds are complete; returns the records, in round order."""
+    done: dict[int, dict[str, Any]] = {}
+    deadline = time.monotonic() + timeout
+    with console.status("waiting for rounds") as status:
+        while sum(1 for r in done.values() if r["status"] == "ok") < rounds:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"only {len(done)} rounds finished within {timeout:.0f} s")
+            observer.poll(0.05)
+            now = time.monotonic()
+            for rid, view in sorted(observer.rounds.items()):
+                if rid in done or view.report is None:
+                    continue
+                if view.complete() or now - view.reported_at > ADVICE_GRACE_S:
+                    done[rid] = fleet.record(view)
+            ok = sum(1 for r in done.values() if r["status"] == "ok")
+            if progress:
+                status.update(f"rounds ok {ok}/{rounds}, aborted {len(done) - ok}")
+    ok_ids = sorted(r for r, rec in done.items() if rec["status"] == "ok")[:rounds]
+    last = ok_ids[-1]
+    return [done[r] for r in sorted(done) if r <= last]
+
+
+def run(args: argparse.Namespace) -> int:
+    log = lifecycle.setup_logging(args.log_level, node="fleet")
+    zone = load_zone(args.config)
+    if not zone.fleet:
+        raise ConfigError(f"--config: {args.config} has no [[fleet]] entries")
+    if args.rounds < 1:
+        raise ConfigError(f"--rounds: must be >= 1, got {args.rounds}")
+    period = args.period if args.period is not None else zone.period_s
+    if not period > 0:
+        raise ConfigError(f"--period: must be > 0, got {period}")
+    connect = args.connect or [zconfig.DEFAULT_ROUTER_ENDPOINT]
+    for ep in connect:
+        zconfig.validate_endpoint(ep, field="--connect")
+    vehicles = zone.vehicle_ids()
+    timeout = args.timeout or (120.0 + args.rounds * (period + zone.round.timeout_s))
+    fleet = Fleet(zone, args.config, connect, args.out, period, args.log_level)
+    t0 = time.monotonic()
+    config = zconfig.build_config(zconfig.client_options(connect))
+    lifecycle.install_signal_handlers()
+    try:
+        with lifecycle.open_session(config) as session:
+            rt = NodeRuntime(session, zone.zone, fleet.observer_keys(), log)
+            observer = Observer(rt, BASE_ID)
+            fleet.start_services(min_members=len(vehicles))
+            fleet.start_vehicles(vehicles)
+            records = collect(fleet, observer, args.rounds, timeout)
+            fleet.stop()
+    except lifecycle.Terminated:
+        console.print("interrupted: stopping the fleet")
+        return 130
+    finally:
+        fleet.stop()
+    result = {
+        "config": str(args.config), "zone": zone.zone, "period_s": period,
+        "processes": dict(fleet.started_counts), "rounds": records,
+        "observer_rejected": dict(observer.rejected), "wall_s": time.monotonic() - t0,
+    }  # fmt: skip
+    write_json(args.out / "fleet.json", result)
+    ok = [r for r in records if r["status"] == "ok"]
+    lat = sorted(r["latency_ms"] for r in ok)
+    wrong = [r for r in ok if r["advised_speed_kmh"] is None or r["oracle_speed_kmh"] is None
+             or abs(r["advised_speed_kmh"] - r["oracle_speed_kmh"]) > 1e-9]  # fmt: skip
+    console.print(
+        f"{len(ok)} ok rounds, {len(records) - len(ok)} aborted; advised {ok[-1]['advised_speed_kmh']} km/h; "
+        f"latency p50 {lat[len(lat) // 2]:.2f} ms, max {lat[-1]:.2f} ms; rounds not matching the oracle: {len(wrong)}"
+    )
+    console.print(f"wrote {args.out / 'fleet.json'}")
+    return 0 if not wrong else 1

@@ -1,0 +1,226 @@
+"""How every node process starts, announces readiness, logs, stops and exits.
+
+A node's ``run`` looks like this::
+
+    def run(args: argparse.Namespace) -> int:
+        log = setup_logging(args.log_level, node="vehicle")
+        return run_node(lambda: _serve(args), log=log)
+
+    def _serve(args: argparse.Namespace) -> int:
+        config = zconfig.build_config(...)          # ConfigError -> exit 2
+        install_signal_handlers()                   # SIGTERM/SIGINT -> SystemExit
+        with open_session(config) as session:       # cannot connect -> exit 3
+            sub = session.declare_subscriber(...)   # channel handler, no callbacks needing puts
+            ready("vehicle", zid=str(session.zid()))
+            ...                                     # loop until a signal ends the block
+        return ExitCode.OK
+
+Why signals become ``SystemExit``: a process that exits with an open zenoh session holding
+callback subscribers or queryables hangs for ever. Raising ``SystemExit`` in the main thread
+unwinds the ``with zenoh.open(...)`` block, which closes the session before the interpreter
+exits. Blocking zenoh calls (``Handler.recv()``) and ``signal.pause()`` are interrupted by the
+signal (measured: ``recv()`` returns control within ~40 ms).
+
+Exit codes (:class:`ExitCode`), the contract with launchers and tests:
+
+====  ==================================================================================
+0     ok, including a requested stop by SIGTERM or SIGINT
+1     any other failure (a bug, an unexpected exception; logged with its traceback)
+2     usage or configuration error (bad flag, bad endpoint, bad config file)
+3     cannot connect: zenoh could not reach the connect endpoints or bind the listen ones
+====  ==================================================================================
+
+Readiness: a node prints exactly one line ``READY {json}`` on stdout once it can serve
+(``{"node": name, "pid": ..., **info}``), then flushes. Other stdout lines may exist (zenoh's
+own Rust logs, when enabled with ``RUST_LOG``, go to stdout), so readers look for the prefix.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import sys
+from collections.abc import Callable, Iterable
+from enum import IntEnum
+from types import FrameType
+from typing import Any
+
+import zenoh
+
+from mpccsas.errors import ConfigError, MpccsasError
+from nodes.zconfig import zenoh_reason
+
+READY_PREFIX = "READY "
+"""Prefix of the single readiness line a node prints on stdout."""
+
+
+class ExitCode(IntEnum):
+    """Process exit codes of every node (see the module docstring)."""
+
+    OK = 0
+    FAILURE = 1
+    USAGE = 2
+    CANNOT_CONNECT = 3
+
+
+class CannotConnectError(MpccsasError):
+    """``zenoh.open`` failed: no connect endpoint was reachable, or a listen endpoint was taken."""
+
+
+class Terminated(SystemExit):
+    """Raised in the main thread by the handler of a stop signal; exits with code 0.
+
+    Being a ``SystemExit`` it unwinds ``with`` blocks (closing zenoh sessions) and is not caught
+    by ``except Exception``.
+    """
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(ExitCode.OK)
+        self.signum = signum
+
+
+_log = logging.getLogger("mpccsas.nodes.lifecycle")
+_stopping = False
+
+
+def _on_stop_signal(signum: int, _frame: FrameType | None) -> None:
+    global _stopping
+    if _stopping:
+        # A second signal during shutdown must not raise inside the session's close, which
+        # could leave zenoh half-closed and hang the exit; a supervisor escalates to SIGKILL.
+        _log.warning("%s again while stopping; ignored", signal.Signals(signum).name)
+        return
+    _stopping = True
+    _log.info("%s received; stopping", signal.Signals(signum).name)
+    raise Terminated(signum)
+
+
+def install_signal_handlers(
+    signals: Iterable[signal.Signals] = (signal.SIGTERM, signal.SIGINT),
+) -> None:
+    """Make each of ``signals`` raise :class:`Terminated` in the main thread (once).
+
+    Must be called from the main thread (Python's rule for ``signal.signal``). Call it before
+    opening the session so that a stop request at any later point unwinds the ``with`` block.
+    """
+    global _stopping
+    _stopping = False
+    for signum in signals:
+        signal.signal(signum, _on_stop_signal)
+
+
+def stop_requested() -> bool:
+    """Whether a stop signal has been received since :func:`install_signal_handlers`."""
+    return _stopping
+
+
+def ready(name: str, /, **info: Any) -> dict[str, Any]:
+    """Print the readiness line ``READY {"node": name, "pid": ..., **info}`` and flush stdout.
+
+    Call it once, when the node can serve (session open, subscriptions and tokens declared).
+    Returns the dict printed.
+
+    Raises:
+        TypeError: if ``info`` is not JSON-serialisable or uses the reserved keys node/pid.
+    """
+    if "node" in info or "pid" in info:
+        raise TypeError("ready(): 'node' and 'pid' are set by ready() itself")
+    record: dict[str, Any] = {"node": name, "pid": os.getpid(), **info}
+    line = READY_PREFIX + json.dumps(record, sort_keys=True, separators=(",", ":"))
+    sys.stdout.write(line + "\n")
+    sys.stdout.flush()
+    return record
+
+
+def parse_ready(line: str) -> dict[str, Any] | None:
+    """Return the dict of a readiness line, or ``None`` if ``line`` is not one.
+
+    Raises:
+        ValueError: if the line has the prefix but its JSON is not an object.
+    """
+    if not line.startswith(READY_PREFIX):
+        return None
+    record = json.loads(line[len(READY_PREFIX) :])
+    if not isinstance(record, dict):
+        raise ValueError(f"readiness line does not hold a JSON object: {line!r}")
+    return record
+
+
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+
+
+def setup_logging(level: str | int = "INFO", *, node: str) -> logging.Logger:
+    """Send Python logging to stderr at ``level`` and return the logger ``mpccsas.nodes.<node>``.
+
+    stdout is left for the readiness line and machine-readable output. Calling it again replaces
+    the handler (idempotent), so tests and subcommands can call it freely.
+
+    Raises:
+        ConfigError: if ``level`` is not a level name or number.
+    """
+    if isinstance(level, str):
+        name = level.upper()
+        if name not in LOG_LEVELS:
+            raise ConfigError(f"--log-level: must be one of {', '.join(LOG_LEVELS)}, got {level!r}")
+        numeric = logging.getLevelName(name)
+    else:
+        numeric = level
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter(f"%(asctime)s %(levelname)s {node}[%(process)d] %(name)s: %(message)s"))
+    root = logging.getLogger()
+    for old in list(root.handlers):
+        root.removeHandler(old)
+    root.addHandler(handler)
+    root.setLevel(numeric)
+    return logging.getLogger(f"mpccsas.nodes.{node}")
+
+
+def open_session(config: zenoh.Config) -> zenoh.Session:
+    """``zenoh.open(config)``, with a failure to connect or to listen raised as a typed error.
+
+    Use it as ``with open_session(config) as session:`` so the session closes however the block
+    ends.
+
+    Raises:
+        CannotConnectError: zenoh could not reach any connect endpoint (within
+            ``connect/timeout_ms``) or could not bind a listen endpoint.
+    """
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as exc:
+        raise CannotConnectError(f"cannot open the zenoh session: {zenoh_reason(exc)}") from exc
+
+
+def exit_code_for(exc: BaseException) -> ExitCode:
+    """The exit code a node uses when ``exc`` ends it (see the table in the module docstring)."""
+    if isinstance(exc, ConfigError):
+        return ExitCode.USAGE
+    if isinstance(exc, CannotConnectError):
+        return ExitCode.CANNOT_CONNECT
+    if isinstance(exc, Terminated):
+        return ExitCode.OK
+    return ExitCode.FAILURE
+
+
+def run_node(body: Callable[[], int], *, log: logging.Logger) -> int:
+    """Run a node's ``body`` and turn how it ended into an exit code.
+
+    ``body`` returns an exit code; a stop signal (:class:`Terminated`) gives 0; a
+    :class:`ConfigError` 2; a :class:`CannotConnectError` 3; any other exception is logged
+    with its traceback and gives 1. Other ``SystemExit``\\ s pass through unchanged.
+    """
+    try:
+        return int(body())
+    except Terminated:
+        return ExitCode.OK
+    except ConfigError as exc:
+        log.error("configuration error: %s", exc)
+        return ExitCode.USAGE
+    except CannotConnectError as exc:
+        log.error("%s", exc)
+        return ExitCode.CANNOT_CONNECT
+    except Exception:
+        log.exception("node failed")
+        return ExitCode.FAILURE

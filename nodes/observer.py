@@ -1,0 +1,102 @@
+"""The launcher's view of a zone: round reports, the advice vehicles adopted, wire bytes.
+
+The observer is a zenoh client with its own (observer) certificate. It subscribes to
+``mpccsas/<zone>/**``, so like the router it sees every payload: sealed shares stay opaque to
+it, which is the point. It verifies the signatures of reports and advice before using them.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any
+
+from mpccsas import codec
+from mpccsas.errors import MpccsasError
+from mpccsas.messages import Kind
+
+from . import reports, topics
+from .runtime import Item, NodeRuntime
+
+BYTE_CLASS = {Kind.SHARE: "shares", Kind.AGGREGATE: "aggregates", Kind.ANNOUNCE: "control",
+              Kind.RESULT: "control", Kind.ABORT: "control"}  # fmt: skip
+
+
+@dataclass(slots=True)
+class RoundView:
+    round_id: int
+    report: dict[str, Any] | None = None
+    advice: dict[str, dict[str, Any]] = field(default_factory=dict)
+    bytes: dict[str, int] = field(default_factory=lambda: {"shares": 0, "aggregates": 0, "control": 0})
+    messages: dict[str, int] = field(default_factory=lambda: {"shares": 0, "aggregates": 0, "control": 0})
+    reported_at: float = 0.0
+
+    @property
+    def members(self) -> list[str]:
+        return list(self.report["members"]) if self.report else []
+
+    def complete(self) -> bool:
+        """Reported, and (for an ok round) every member's advice is in."""
+        if self.report is None:
+            return False
+        return self.report["status"] != "ok" or set(self.advice) >= set(self.members)
+
+
+class Observer:
+    def __init__(self, rt: NodeRuntime, base_id: str) -> None:
+        self.rt = rt
+        self.base_id = base_id
+        self.rounds: dict[int, RoundView] = {}
+        self.advice_by_vehicle: dict[str, dict[str, Any]] = {}
+        self.rejected: defaultdict[str, int] = defaultdict(int)
+        rt.subscribe(f"{topics.zone_root(rt.zone)}/**", "zone")
+
+    def view(self, round_id: int) -> RoundView:
+        v = self.rounds.get(round_id)
+        if v is None:
+            v = self.rounds[round_id] = RoundView(round_id)
+        return v
+
+    def poll(self, timeout: float) -> bool:
+        """Handle what arrived within ``timeout`` s; True if anything did."""
+        deadline = time.monotonic() + timeout
+        got = False
+        while True:
+            item = self.rt.next_item(max(deadline - time.monotonic(), 0.0))
+            if item is None:
+                return got
+            got = True
+            self._on_item(item)
+            if time.monotonic() >= deadline:
+                return got
+
+    def _on_item(self, item: Item) -> None:
+        parts = item.key.split("/")
+        what = parts[2] if len(parts) > 2 else ""
+        if what in ("share", "aggregate", "announce", "result"):
+            try:
+                env, message = codec.decode_message(item.payload)
+            except MpccsasError:
+                self.rejected["malformed"] += 1
+                return
+            cls = BYTE_CLASS[env.kind]
+            v = self.view(message.round_id)
+            v.bytes[cls] += len(item.payload)
+            v.messages[cls] += 1
+        elif what in ("report", "advice"):
+            try:
+                claimed, _ = reports.unpack(item.payload)
+                self.rt.ensure_keys([claimed])
+                sender, body = reports.unpack(item.payload, self.rt.directory)
+            except MpccsasError as exc:
+                self.rejected[what] += 1
+                self.rt.log.warning("observer rejected %s: %s", what, exc)
+                return
+            if what == "report" and sender == self.base_id:
+                v = self.view(int(body["r"]))
+                v.report = body
+                v.reported_at = time.monotonic()
+            elif what == "advice" and sender == topics.last_chunk(item.key):
+                self.view(int(body["r"])).advice[sender] = body
+                self.advice_by_vehicle[sender] = body

@@ -1,0 +1,65 @@
+"""Key expressions: every topic the nodes use, in one place.
+
+mpccsas/<zone>/announce            base -> all       Announce (signed)
+mpccsas/<zone>/result              base -> all       Result | Abort (signed)
+mpccsas/<zone>/share/<recipient>   vehicle -> one    Share (sealed to the recipient)
+mpccsas/<zone>/aggregate           vehicle -> base   Aggregate (signed)
+mpccsas/<zone>/member/<id>         liveliness token of a vehicle that opted in
+mpccsas/<zone>/cert/<id>           queryable: the node's CA-signed certificate
+mpccsas/<zone>/advice/<id>         vehicle -> its car (bridge/launcher): the adopted speed
+mpccsas/<zone>/report              base -> observers: one record per finished round
+mpccsas/<zone>/graph               bridge -> base: V2V graph snapshot with an epoch
+mpccsas/<zone>/step                bridge -> base: lockstep round request
+"""
+
+from __future__ import annotations
+
+PREFIX = "mpccsas"
+
+
+def zone_root(zone: str) -> str:
+    return f"{PREFIX}/{zone}"
+
+
+def announce(zone: str) -> str:
+    return f"{PREFIX}/{zone}/announce"
+
+
+def result(zone: str) -> str:
+    return f"{PREFIX}/{zone}/result"
+
+
+def share(zone: str, recipient: str) -> str:
+    return f"{PREFIX}/{zone}/share/{recipient}"
+
+
+def aggregate(zone: str) -> str:
+    return f"{PREFIX}/{zone}/aggregate"
+
+
+def member(zone: str, node_id: str = "*") -> str:
+    return f"{PREFIX}/{zone}/member/{node_id}"
+
+
+def cert(zone: str, node_id: str = "*") -> str:
+    return f"{PREFIX}/{zone}/cert/{node_id}"
+
+
+def advice(zone: str, node_id: str = "*") -> str:
+    return f"{PREFIX}/{zone}/advice/{node_id}"
+
+
+def report(zone: str) -> str:
+    return f"{PREFIX}/{zone}/report"
+
+
+def graph(zone: str) -> str:
+    return f"{PREFIX}/{zone}/graph"
+
+
+def step(zone: str) -> str:
+    return f"{PREFIX}/{zone}/step"
+
+
+def last_chunk(key: str) -> str:
+    return key.rsplit("/", 1)[-1]

@@ -1,0 +1,130 @@
+"""`mpccsas vehicle`: one car's node.
+
+It holds its private cost model and keys, checks in with a liveliness token, runs the core's
+VehicleMachine, and reports the advice it adopts to its car on ``mpccsas/<zone>/advice/<id>``
+(signed). The dummy vehicle (nodes/dummy.py) shares this shell.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from mpccsas.errors import ConfigError, MpccsasError
+from mpccsas.events import Advice, Output, Rejected, RoundFailed
+from mpccsas.messages import MESSAGE_TYPES, Announce, Message
+from mpccsas.sharing import bytes_source
+from mpccsas.vehicle import VehicleMachine, _Participant
+
+from . import lifecycle, reports, topics, zconfig
+from .keys import load
+from .models import resolve_model
+from .runtime import Item, NodeRuntime, run_loop
+
+TICK_S = 0.05
+"""How often deadlines are checked when no message arrives."""
+
+MachineFactory = Callable[[NodeRuntime, argparse.Namespace], _Participant]
+
+
+def add_common(parser: argparse.ArgumentParser) -> None:
+    zconfig.add_zenoh_arguments(parser, listen=False, default_connect=[zconfig.DEFAULT_ROUTER_ENDPOINT])
+    parser.add_argument("--zone", default="zone-0", help="base-station zone id (default zone-0)")
+    parser.add_argument("--key", type=Path, required=True, help="this node's key file (from provisioning)")
+    parser.add_argument("--base-id", default="base", help="id of the zone's base station (default base)")
+    parser.add_argument("--log-level", default="INFO", help="log level of this node (default INFO)")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_common(parser)
+    parser.add_argument("--model", required=True, help="cost model (e.g. R011, bimodal, sumo:HBEFA4/PC_petrol_Euro-4)")
+
+
+class ParticipantNode:
+    """Feeds authenticated frames to a vehicle or dummy machine and publishes what it returns."""
+
+    def __init__(self, rt: NodeRuntime, machine: _Participant, base_id: str) -> None:
+        self.rt = rt
+        self.machine = machine
+        self.base_id = base_id
+        self.me = rt.keys.identity.node_id
+
+    def on_item(self, item: Item) -> None:
+        decoded = self.rt.decode(item)
+        if decoded is None:
+            return
+        sender, message = decoded
+        if isinstance(message, Announce):
+            # Keys of everyone we exchange shares with, before the machine needs them.
+            peers = [*message.in_of(self.me), *dict(message.graph).get(self.me, ())]
+            missing = self.rt.ensure_keys(peers)
+            if missing:
+                self.rt.log.warning("round %d: no certificate for %s", message.round_id, missing)
+        self.feed(message, sender, item.t_wall)
+
+    def feed(self, message: Message, sender: str, t_wall: float) -> None:
+        try:
+            outputs = self.machine.handle(message, time.monotonic(), sender)
+        except MpccsasError as exc:
+            self.rt.reject(str(exc))
+            return
+        self.emit(outputs, t_wall)
+
+    def emit(self, outputs: list[Output], t_wall: float) -> None:
+        for o in outputs:
+            if isinstance(o, Advice):
+                body = {"r": o.round_id, "speed": o.speed_kmh, "idx": o.grid_index, "t": t_wall}
+                self.rt.publish(topics.advice(self.rt.zone, self.me), reports.pack(self.rt.keys.identity, body))
+            elif isinstance(o, RoundFailed):
+                self.rt.log.info("round %d failed: %s", o.round_id, o.reason)
+            elif isinstance(o, Rejected):
+                self.rt.reject(f"early share from {o.sender}: {o.reason}")
+            elif isinstance(o, MESSAGE_TYPES):
+                self.rt.send(o, self.base_id)
+
+    def on_tick(self) -> float:
+        self.emit(self.machine.tick(time.monotonic()), time.time())
+        return TICK_S
+
+
+def serve(args: argparse.Namespace, role: str, make_machine: MachineFactory) -> int:
+    """Run a participant node (vehicle or dummy) until SIGTERM/SIGINT."""
+    log = lifecycle.setup_logging(args.log_level, node=role)
+    lifecycle.install_signal_handlers()
+
+    def body() -> int:
+        keys = load(args.key)
+        if keys.role != role:
+            raise ConfigError(f"--key: {args.key} is a {keys.role} key, not a {role} key")
+        config = zconfig.build_config(zconfig.options_from_args(args, mode="client"))
+        with lifecycle.open_session(config) as session:
+            rt = NodeRuntime(session, args.zone, keys, log)
+            node = ParticipantNode(rt, make_machine(rt, args), args.base_id)
+            rt.subscribe(topics.announce(args.zone), "announce")
+            rt.subscribe(topics.result(args.zone), "result")
+            rt.subscribe(topics.share(args.zone, node.me), "share")
+            rt.serve_certificate()
+            if role == "vehicle":
+                # After the certificate queryable: whoever sees the token can fetch our key.
+                rt.declare_member_token()
+            lifecycle.ready(role, id=node.me, zone=args.zone)
+            run_loop(rt, node.on_item, node.on_tick)
+        return 0
+
+    return lifecycle.run_node(body, log=log)
+
+
+def run(args: argparse.Namespace) -> int:
+    model = resolve_model(args.model)
+
+    def make(rt: NodeRuntime, a: argparse.Namespace) -> _Participant:
+        # Shares must come from a CSPRNG: os.urandom, not a seeded Generator.
+        draw = bytes_source(os.urandom)
+        return VehicleMachine(
+            rt.keys.identity.node_id, a.base_id, model, rt.keyring, draw, group_secret=rt.keys.group_secret
+        )
+
+    return serve(args, "vehicle", make)
