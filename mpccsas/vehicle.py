@@ -125,6 +125,13 @@ class _Participant:
             raise self._error(f"{kind_of(message).value} is illegal in this phase", message, sender)
         return handler(self, message, now)
 
+    def deadline(self) -> float | None:
+        """When :meth:`tick` next has something to do (None: nothing pending)."""
+        r = self._round
+        if r is not None and r.phase in (Phase.SHARING, Phase.AWAITING_RESULT):
+            return r.deadline
+        return None
+
     def tick(self, now: float) -> list[Output]:
         r = self._round
         if r is not None and r.phase in (Phase.SHARING, Phase.AWAITING_RESULT) and now > r.deadline:

@@ -38,24 +38,41 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dummy-id", default=DEFAULT_DUMMY, help="id of the dummy vehicle node (default dummy)")
     parser.add_argument("--period", type=float, default=None, help="seconds between rounds (default: config)")
     parser.add_argument("--min-members", type=int, default=1, help="members needed before the first round")
+    parser.add_argument(
+        "--checkin-timeout",
+        type=float,
+        default=3.0,
+        help="lockstep: how long a step's round waits for zone cars whose node has not checked in",
+    )
+    parser.add_argument(
+        "--schedule",
+        choices=("period", "step"),
+        default="period",
+        help="period: a round every period and on membership change; step: one round per graph "
+        "snapshot the SUMO bridge publishes (lockstep with the simulation)",
+    )
     parser.add_argument("--log-level", default="INFO", help="log level of this node (default INFO)")
 
 
 def build_graph(members: list[str], cfg: GraphConfig, round_hint: int, bridge: dict[str, list[str]] | None) -> Digraph:
     """The graph snapshot a round uses over ``members`` (sorted ids)."""
-    n = len(members)
     if cfg.topology == "ring":
         return Digraph.ring(members)
     if cfg.topology == "complete":
         return Digraph.from_edges(members, {v: [u for u in members if u != v] for v in members})
-    if cfg.topology == "random-out":
-        rng = np.random.default_rng([cfg.seed, round_hint])
-        k = min(cfg.out_degree, n - 1)
-        out = {v: list(rng.choice([u for u in members if u != v], size=k, replace=False)) if k else [] for v in members}
-        return Digraph.from_edges(members, out)
-    # bridge: the V2V graph the SUMO bridge published, restricted to the members
+    # random-out: out_degree picks among all other members; bridge: the radio neighbours the
+    # SUMO bridge published, at most out_degree of them (0: all). A fresh pick every round.
+    rng = np.random.default_rng([cfg.seed, round_hint])
     known = set(members)
-    out = {v: [u for u in (bridge or {}).get(v, []) if u in known] for v in members}
+    out: dict[str, list[str]] = {}
+    for v in members:
+        if cfg.topology == "random-out":
+            candidates = [u for u in members if u != v]
+        else:
+            candidates = [u for u in (bridge or {}).get(v, []) if u in known and u != v]
+        if cfg.out_degree and len(candidates) > cfg.out_degree:
+            candidates = [str(u) for u in rng.choice(candidates, size=cfg.out_degree, replace=False)]
+        out[v] = candidates
     return Digraph.from_edges(members, out)
 
 
@@ -76,8 +93,13 @@ class BaseNode:
     members: set[str] = field(default_factory=set)
     next_round_at: float = 0.0
     started: bool = False
+    schedule: str = "period"
     bridge_graph: dict[str, list[str]] | None = None
+    bridge_members: set[str] | None = None
     bridge_epoch: int = 0
+    step_pending: bool = False
+    step_since: float = 0.0
+    checkin_timeout_s: float = 3.0
     timing: _Timing = field(default_factory=_Timing)
 
     def on_item(self, item: Item) -> None:
@@ -99,17 +121,22 @@ class BaseNode:
             self.rt.reject(f"member token with invalid id {node_id!r}")
             return
         if joined:
-            if self.rt.ensure_keys([node_id]):
-                self.rt.reject(f"member {node_id}: no valid certificate; not admitted")
+            # Only vehicles are members: anyone may declare a token, and one for the dummy, the
+            # base or an observer (valid certificates, other roles) would stall every round.
+            if self.rt.ensure_keys([node_id]) or self.rt.roles.get(node_id) != "vehicle":
+                self.rt.reject(f"member {node_id}: no valid vehicle certificate; not admitted")
                 return
             self.members.add(node_id)
             self.rt.log.info("member %s joined (%d members)", node_id, len(self.members))
         else:
+            if node_id not in self.members:
+                return  # a token we never admitted went away: membership did not change
             self.members.discard(node_id)
             self.rt.forget(node_id)
             self.rt.log.info("member %s left (%d members)", node_id, len(self.members))
             self._emit(self.machine.member_left(node_id, time.monotonic()))
-        self.next_round_at = time.monotonic()  # membership changed: a round at once
+        if self.schedule == "period":
+            self.next_round_at = time.monotonic()  # membership changed: a round at once
 
     def _on_graph(self, item: Item) -> None:
         """A V2V graph snapshot from the bridge, signed by a CA-certified node."""
@@ -117,20 +144,42 @@ class BaseNode:
             claimed, _ = reports.unpack(item.payload)
             self.rt.ensure_keys([claimed])
             _, body = reports.unpack(item.payload, self.rt.directory)
-            out, epoch = body["out"], body["epoch"]
-            if type(epoch) is not int or type(out) is not dict:
-                raise ConfigError("graph: 'epoch' must be an int and 'out' a map")
+            out, epoch, members = body["out"], body["epoch"], body["members"]
+            if type(epoch) is not int or type(out) is not dict or type(members) is not list:
+                raise ConfigError("graph: needs int 'epoch', map 'out' and list 'members'")
         except (MpccsasError, KeyError) as exc:
             self.rt.reject(f"graph: {exc}")
             return
+        if epoch <= self.bridge_epoch and self.bridge_graph is not None:
+            self.rt.reject(f"graph: stale epoch {epoch} (have {self.bridge_epoch})")
+            return
         self.bridge_graph = {str(k): [str(x) for x in v] for k, v in out.items() if isinstance(v, list)}
+        self.bridge_members = {str(m) for m in members}
         self.bridge_epoch = epoch
+        if self.schedule == "step":
+            self.step_pending = True
+            self.step_since = time.monotonic()
+
+    def round_members(self) -> list[str]:
+        """Who a round can include: checked-in members, and in lockstep only those the bridge
+        still sees in the zone (a car that left is being stopped: no point waiting for it)."""
+        if self.schedule == "step" and self.bridge_members is not None:
+            return sorted(self.members & self.bridge_members)
+        return sorted(self.members)
 
     def on_tick(self) -> float:
         now = time.monotonic()
         self._emit(self.machine.tick(now))
         if self.machine.in_progress():
             return 0.02
+        if self.schedule == "step":
+            if self.step_pending:
+                absent = (self.bridge_members or set()) - self.members
+                if absent and now - self.step_since < self.checkin_timeout_s:
+                    return 0.01  # zone cars still booting their node: wait for their check-in
+                self.step_pending = False
+                self._start_round(now)
+            return 0.05
         if not self.started and len(self.members) < self.min_members:
             return 0.1
         if now >= self.next_round_at and self.members:
@@ -139,7 +188,12 @@ class BaseNode:
         return max(self.next_round_at - now, 0.0)
 
     def _start_round(self, now: float) -> None:
-        members = sorted(self.members)
+        members = self.round_members()
+        if not members:
+            # Nobody to advise this step: say so, so a lockstep bridge does not wait.
+            self.timing = _Timing(time.time(), self.bridge_epoch)
+            self._report(-1, "empty", (), reason="no members", wire_index=-1)
+            return
         rid = self.machine.next_round_id
         graph = build_graph(members, self.zone.graph, rid, self.bridge_graph)
         self.started = True
@@ -160,7 +214,9 @@ class BaseNode:
                 a = self.machine.current
                 members = a.members if a is not None and a.round_id == o.round_id else ()
                 self._report(o.round_id, "aborted", members, reason=o.reason, wire_index=-1)
-                self.next_round_at = time.monotonic()  # re-run with who is still present
+                # Re-run at once with who is still present (in lockstep: for the same step).
+                self.next_round_at = time.monotonic()
+                self.step_pending = self.schedule == "step"
             elif isinstance(o, MESSAGE_TYPES):
                 if isinstance(o, Announce):
                     self.timing.announce_wall = time.time()
@@ -191,7 +247,10 @@ def run(args: argparse.Namespace) -> int:
         with lifecycle.open_session(config) as session:
             rt = NodeRuntime(session, zone.zone, keys, log)
             machine = BaseStationMachine(keys.identity.node_id, zone.round, dummy_id=args.dummy_id)
-            node = BaseNode(rt, machine, zone, args.period or zone.period_s, args.min_members, args.dummy_id)
+            node = BaseNode(
+                rt, machine, zone, args.period or zone.period_s, args.min_members, args.dummy_id,
+                schedule=args.schedule, checkin_timeout_s=args.checkin_timeout,
+            )  # fmt: skip
             rt.subscribe(topics.aggregate(zone.zone), "aggregate")
             rt.subscribe(topics.graph(zone.zone), "graph")
             rt.serve_certificate()

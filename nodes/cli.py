@@ -14,6 +14,8 @@ from collections.abc import Sequence
 
 from mpccsas.errors import ConfigError
 
+from .lifecycle import CannotConnectError
+
 # subcommand -> (module under nodes/, one-line help); modules expose add_arguments and run
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("demo", "closed-loop SUMO highway demo (the main job)"),
@@ -30,42 +32,41 @@ COMMANDS: dict[str, tuple[str, str]] = {
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_UNREACHABLE, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
 
-def _available() -> dict[str, object]:
-    mods: dict[str, object] = {}
-    for name, (module, _) in COMMANDS.items():
-        try:
-            mods[name] = importlib.import_module(f"nodes.{module}")
-        except ModuleNotFoundError as exc:
-            if exc.name != f"nodes.{module}":
-                raise
-    return mods
-
-
-def build_parser() -> tuple[argparse.ArgumentParser, dict[str, object]]:
+def build_parser(argv: Sequence[str]) -> tuple[argparse.ArgumentParser, object | None]:
+    """The parser; only the chosen subcommand's module is imported (a vehicle process must not
+    pay for matplotlib or SUMO), all of them for plain ``mpccsas -h``."""
+    chosen = next((a for a in argv if not a.startswith("-")), None)
     parser = argparse.ArgumentParser(
         prog="mpccsas", description="Privacy-preserving consensus speed advisory (MPC-CSAS)"
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    mods = _available()
-    for name, mod in mods.items():
-        p = sub.add_parser(name, help=COMMANDS[name][1], description=COMMANDS[name][1])
-        mod.add_arguments(p)  # type: ignore[attr-defined]
-    return parser, mods
+    picked = None
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        if chosen == name:
+            picked = importlib.import_module(f"nodes.{module}")
+            picked.add_arguments(p)
+    return parser, picked
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser, mods = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser, module = build_parser(argv)
     args = parser.parse_args(argv)
+    assert module is not None  # argparse exits on a missing or unknown command
     logging.basicConfig(
         level=getattr(logging, str(getattr(args, "log_level", "WARNING")).upper(), logging.WARNING),
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
     try:
-        code: int = mods[args.command].run(args)  # type: ignore[attr-defined]
+        code: int = module.run(args)  # type: ignore[attr-defined]
     except ConfigError as exc:
         print(f"mpccsas {args.command}: configuration error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except CannotConnectError as exc:
+        print(f"mpccsas {args.command}: {exc}", file=sys.stderr)
+        return EXIT_UNREACHABLE
     except KeyboardInterrupt:
         return EXIT_INTERRUPTED
     return code

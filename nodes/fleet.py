@@ -62,6 +62,7 @@ class Fleet:
     models: dict[str, CostModel] = field(default_factory=dict)
     model_names: dict[str, str] = field(default_factory=dict)
     started_counts: dict[str, int] = field(default_factory=lambda: {"vehicles": 0, "base": 0, "dummy": 0})
+    checked_out: int = 0
 
     def __post_init__(self) -> None:
         self.provisioner = keyfiles.Provisioner(self.out / "keys")
@@ -80,7 +81,7 @@ class Fleet:
         self.procs[name] = proc
         return proc
 
-    def start_services(self, min_members: int) -> None:
+    def start_services(self, min_members: int, extra_base_args: tuple[str, ...] = ()) -> None:
         dummy_key = self.provisioner.issue(DUMMY_ID, "dummy")
         base_key = self.provisioner.issue(BASE_ID, "base")
         self._spawn(
@@ -88,7 +89,7 @@ class Fleet:
         ).wait_ready(READY_TIMEOUT_S)
         self.started_counts["dummy"] += 1
         base_args = ["base", *self._common(base_key), "--config", str(self.config_path), "--dummy-id", DUMMY_ID,
-                     "--period", str(self.period_s), "--min-members", str(min_members)]  # fmt: skip
+                     "--period", str(self.period_s), "--min-members", str(min_members), *extra_base_args]  # fmt: skip
         self._spawn(BASE_ID, base_args).wait_ready(READY_TIMEOUT_S)
         self.started_counts["base"] += 1
 
@@ -115,6 +116,12 @@ class Fleet:
             for i, proc in enumerate(procs, 1):
                 proc.wait_ready(READY_TIMEOUT_S)
                 status.update(f"vehicle processes ready: {i}/{len(procs)}")
+
+    def retire_vehicle(self, vehicle_id: str) -> None:
+        """Check a vehicle out: SIGTERM its process (a clean exit withdraws its token) without
+        waiting; :meth:`stop` reaps it."""
+        self.procs[vehicle_id].terminate()
+        self.checked_out += 1
 
     def kill_vehicle(self, vehicle_id: str) -> None:
         """SIGKILL a vehicle, as a crash or a car leaving radio range would end it."""

@@ -8,7 +8,7 @@
   ``max_speed_kmh``, ``speed_factor_dev``, ``sigma`` (one SUMO vType and one flow each).
 - ``[participation]``: ``opt_in_rate``, ``compliance_rate`` (per-car Bernoulli draws).
 - ``[coverage]``: ``start_m``, ``end_m`` (the stretch of road the base station covers).
-- ``[v2v]``: ``range_m`` (every car's radio range).
+- ``[v2v]``: ``range_m``, ``range_spread_m`` (radio ranges, different per car).
 
 Other top-level tables are left to other node configs. Inside the tables above an unknown key,
 a wrong type (a bool is not a number) or a broken rule raises :class:`ConfigError` naming the
@@ -187,12 +187,20 @@ class CoverageConfig:
 
 @dataclass(frozen=True, slots=True)
 class V2VConfig:
-    """Every car hears every car within ``range_m`` metres."""
+    """Car i hears car j within i's radio range: ``range_m`` plus a per-car offset drawn
+    uniformly from [-range_spread_m, +range_spread_m] (ranges differ per vehicle)."""
 
     range_m: float = 300.0
+    range_spread_m: float = 100.0
 
     def __post_init__(self) -> None:
         _require(0.0 < self.range_m <= 5000.0, "v2v.range_m", "must be in (0, 5000]", self.range_m)
+        _require(
+            0.0 <= self.range_spread_m < self.range_m,
+            "v2v.range_spread_m",
+            "must be in [0, range_m)",
+            self.range_spread_m,
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -235,7 +243,7 @@ _KEYS: dict[str, dict[str, str]] = {
     },
     "participation": {"opt_in_rate": _FLOAT, "compliance_rate": _FLOAT},
     "coverage": {"start_m": _FLOAT, "end_m": _FLOAT},
-    "v2v": {"range_m": _FLOAT},
+    "v2v": {"range_m": _FLOAT, "range_spread_m": _FLOAT},
 }
 
 

@@ -18,8 +18,21 @@ A node's ``run`` looks like this::
 Why signals become ``SystemExit``: a process that exits with an open zenoh session holding
 callback subscribers or queryables hangs for ever. Raising ``SystemExit`` in the main thread
 unwinds the ``with zenoh.open(...)`` block, which closes the session before the interpreter
-exits. Blocking zenoh calls (``Handler.recv()``) and ``signal.pause()`` are interrupted by the
-signal (measured: ``recv()`` returns control within ~40 ms).
+exits.
+
+Which thread gets the signal matters. The kernel may deliver a process-directed SIGTERM to any
+thread that does not block it, and zenoh runs its own threads (``app-0``, ``net-0``, ``acc-0``,
+plus a Python thread for callbacks). Python then only sets a flag; a main thread sleeping in
+``signal.pause()``, ``threading.Event.wait()`` or ``queue.get()`` without a timeout is never woken
+and the process ignores the SIGTERM (seen under load; reproduced with ``tgkill`` to ``app-0``).
+Hence:
+
+- :func:`open_session` blocks the stop signals while ``zenoh.open`` starts zenoh's threads, which
+  inherit that mask, so zenoh's own threads never take them;
+- :func:`install_signal_handlers` also sets a wakeup fd, and :func:`wait_for_stop` blocks on it,
+  so a signal taken by any other thread still wakes the main thread;
+- zenoh's ``Handler.recv()`` polls Python's signal flag itself (a stop raises out of it), and
+  ``queue.get(timeout=...)`` in a loop sees the flag at the latest when the timeout expires.
 
 Exit codes (:class:`ExitCode`), the contract with launchers and tests:
 
@@ -41,11 +54,12 @@ import json
 import logging
 import os
 import signal
+import socket
 import sys
 from collections.abc import Callable, Iterable
 from enum import IntEnum
 from types import FrameType
-from typing import Any
+from typing import Any, NoReturn
 
 import zenoh
 
@@ -81,8 +95,14 @@ class Terminated(SystemExit):
         self.signum = signum
 
 
+STOP_SIGNALS: tuple[signal.Signals, ...] = (signal.SIGTERM, signal.SIGINT)
+"""The signals that ask a node to stop (exit code 0)."""
+
 _log = logging.getLogger("mpccsas.nodes.lifecycle")
+# Signal dispositions are process-wide, so this state is too: whether a stop was requested, and
+# the socket pair whose write end Python's C-level handler writes to (see wait_for_stop).
 _stopping = False
+_wakeup: tuple[socket.socket, socket.socket] | None = None
 
 
 def _on_stop_signal(signum: int, _frame: FrameType | None) -> None:
@@ -97,18 +117,41 @@ def _on_stop_signal(signum: int, _frame: FrameType | None) -> None:
     raise Terminated(signum)
 
 
-def install_signal_handlers(
-    signals: Iterable[signal.Signals] = (signal.SIGTERM, signal.SIGINT),
-) -> None:
+def install_signal_handlers(signals: Iterable[signal.Signals] = STOP_SIGNALS) -> None:
     """Make each of ``signals`` raise :class:`Terminated` in the main thread (once).
 
-    Must be called from the main thread (Python's rule for ``signal.signal``). Call it before
-    opening the session so that a stop request at any later point unwinds the ``with`` block.
+    Also installs the wakeup fd :func:`wait_for_stop` blocks on. Must be called from the main
+    thread (Python's rule for ``signal.signal``). Call it before opening the session so that a
+    stop request at any later point unwinds the ``with`` block.
     """
-    global _stopping
+    global _stopping, _wakeup
     _stopping = False
     for signum in signals:
         signal.signal(signum, _on_stop_signal)
+    if _wakeup is None:
+        reader, writer = socket.socketpair()
+        writer.setblocking(False)  # set_wakeup_fd requires it; a full buffer just drops bytes
+        signal.set_wakeup_fd(writer.fileno(), warn_on_full_buffer=False)
+        _wakeup = (reader, writer)
+
+
+def wait_for_stop() -> NoReturn:
+    """Block the main thread until a stop signal raises :class:`Terminated` out of this call.
+
+    Unlike ``signal.pause()`` it also wakes when the signal was delivered to another thread.
+
+    Raises:
+        Terminated: on SIGTERM/SIGINT (the only way it returns).
+        RuntimeError: if :func:`install_signal_handlers` was not called first.
+    """
+    if _wakeup is None:
+        raise RuntimeError("wait_for_stop() needs install_signal_handlers() first")
+    reader = _wakeup[0]
+    while True:
+        # Returns when Python's C handler writes the signal number here (signal taken by another
+        # thread: our handler runs right after, before the next call) or fails with EINTR (signal
+        # taken by this thread: Python runs the handler, which raises, instead of retrying).
+        reader.recv(64)
 
 
 def stop_requested() -> bool:
@@ -181,16 +224,21 @@ def open_session(config: zenoh.Config) -> zenoh.Session:
     """``zenoh.open(config)``, with a failure to connect or to listen raised as a typed error.
 
     Use it as ``with open_session(config) as session:`` so the session closes however the block
-    ends.
+    ends. The stop signals are blocked in the calling thread while zenoh starts its threads (on
+    the first open in the process), so those threads never take them; a stop signal arriving
+    meanwhile is handled as soon as this returns.
 
     Raises:
         CannotConnectError: zenoh could not reach any connect endpoint (within
             ``connect/timeout_ms``) or could not bind a listen endpoint.
     """
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
     try:
         return zenoh.open(config)
     except zenoh.ZError as exc:
         raise CannotConnectError(f"cannot open the zenoh session: {zenoh_reason(exc)}") from exc
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 def exit_code_for(exc: BaseException) -> ExitCode:

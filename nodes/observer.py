@@ -67,11 +67,12 @@ class Observer:
             if item is None:
                 return got
             got = True
-            self._on_item(item)
+            self.handle(item)
             if time.monotonic() >= deadline:
                 return got
 
-    def _on_item(self, item: Item) -> None:
+    def handle(self, item: Item) -> None:
+        """Account for one item seen under the zone (other topics are ignored)."""
         parts = item.key.split("/")
         what = parts[2] if len(parts) > 2 else ""
         if what in ("share", "aggregate", "announce", "result"):

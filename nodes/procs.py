@@ -199,6 +199,11 @@ class Proc:
         if self.popen.poll() is None:
             self.popen.send_signal(signum)
 
+    def terminate(self) -> None:
+        """SIGTERM the child's whole group without waiting; :meth:`stop` reaps it later."""
+        if self.popen.poll() is None:
+            _signal_group(self.pgid, signal.SIGTERM)
+
     def kill(self) -> None:
         """SIGKILL the child process only, as a crash would; see :meth:`stop` for a clean stop."""
         self.send_signal(signal.SIGKILL)

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 from collections.abc import Sequence
 from typing import NoReturn
@@ -29,6 +28,7 @@ from nodes.lifecycle import (
     ready,
     run_node,
     setup_logging,
+    wait_for_stop,
 )
 
 NODE = "router"
@@ -71,9 +71,7 @@ def _serve(args: argparse.Namespace) -> NoReturn:
         # zenoh.open returns only once the listeners are bound (it fails otherwise), so the
         # endpoints accept connections from this point on.
         ready(NODE, zid=str(session.zid()), listen=listen, connect=connect)
-        while True:
-            # Sleep until a signal; the stop handler raises out of pause() and the with block.
-            signal.pause()
+        wait_for_stop()  # raises Terminated out of the with block, closing the session
 
 
 def main(argv: Sequence[str] | None = None) -> int:

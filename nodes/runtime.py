@@ -49,6 +49,7 @@ class NodeRuntime:
         self.directory = KeyDirectory()
         self.directory.add(keys.identity.node_id, keys.identity.public_key)
         self.keyring = Keyring(keys.identity, self.directory)
+        self.roles: dict[str, str] = {keys.identity.node_id: keys.role}  # certified role of each known id
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._held: list[Any] = []  # subscribers, queryables, tokens: dropped ones are undeclared
         self.rejected = 0
@@ -98,7 +99,10 @@ class NodeRuntime:
                 if reply.ok is None:
                     continue
                 try:
-                    certs.admit(self.directory, reply.ok.payload.to_bytes(), self.keys.ca_public_key, expect_id=node_id)
+                    cert = certs.admit(
+                        self.directory, reply.ok.payload.to_bytes(), self.keys.ca_public_key, expect_id=node_id
+                    )
+                    self.roles[node_id] = cert.role
                 except MpccsasError as exc:
                     self.log.warning("rejected certificate for %s: %s", node_id, exc)
         return [i for i in missing if i not in self.directory]
@@ -106,6 +110,7 @@ class NodeRuntime:
     def forget(self, node_id: str) -> None:
         self.directory.remove(node_id)
         self.keyring.forget(node_id)
+        self.roles.pop(node_id, None)
 
     # ---------------------------------------------------------------- messages
     def decode(self, item: Item) -> tuple[str, Message] | None:

@@ -57,8 +57,8 @@ def graph(zone: str) -> str:
     return f"{PREFIX}/{zone}/graph"
 
 
-def step(zone: str) -> str:
-    return f"{PREFIX}/{zone}/step"
+def positions(zone: str) -> str:
+    return f"{PREFIX}/{zone}/positions"
 
 
 def last_chunk(key: str) -> str:

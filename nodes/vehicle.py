@@ -24,8 +24,9 @@ from .keys import load
 from .models import resolve_model
 from .runtime import Item, NodeRuntime, run_loop
 
-TICK_S = 0.05
-"""How often deadlines are checked when no message arrives."""
+MAX_WAIT_S = 1.0
+"""Longest the loop blocks without a message; a stop signal delivered to one of zenoh's
+threads is only acted on when the main thread wakes."""
 
 MachineFactory = Callable[[NodeRuntime, argparse.Namespace], _Participant]
 
@@ -86,8 +87,10 @@ class ParticipantNode:
                 self.rt.send(o, self.base_id)
 
     def on_tick(self) -> float:
-        self.emit(self.machine.tick(time.monotonic()), time.time())
-        return TICK_S
+        now = time.monotonic()
+        self.emit(self.machine.tick(now), time.time())
+        deadline = self.machine.deadline()
+        return MAX_WAIT_S if deadline is None else min(max(deadline - now, 0.0) + 1e-3, MAX_WAIT_S)
 
 
 def serve(args: argparse.Namespace, role: str, make_machine: MachineFactory) -> int:

@@ -20,7 +20,7 @@ rule. Example (configs/paper_case1.toml)::
 
     [graph]
     topology = "ring"       # ring | complete | random-out | bridge
-    out_degree = 2          # random-out only
+    out_degree = 2          # random-out: shares per vehicle; bridge: at most this many (0: all)
 
     [[fleet]]               # static fleets: ids are <model>-<n>, n = 1..count
     model = "R004"
@@ -40,10 +40,15 @@ from mpccsas.grid import SpeedGrid
 from mpccsas.messages import Arithmetic, MaskMode, valid_id
 
 TOPOLOGIES = ("ring", "complete", "random-out", "bridge")
+HIGHWAY_TABLES = frozenset({"road", "simulation", "vehicle_types", "participation", "coverage", "v2v"})
 
 
 @dataclass(frozen=True, slots=True)
 class GraphConfig:
+    """``out_degree``: shares per vehicle for random-out; for bridge, the most radio neighbours
+    a vehicle shares with in one round (0: all of them). Each share costs a sealed message, and
+    the exposure coalition is already base + in + out neighbours with a few."""
+
     topology: str = "ring"
     out_degree: int = 2
     seed: int = 0
@@ -92,7 +97,8 @@ def _only(table: dict[str, Any], allowed: set[str], where: str) -> None:
 
 
 def parse(data: dict[str, Any], name: str = "<config>") -> ZoneConfig:
-    _only(data, {"zone", "round", "graph", "fleet"}, name)
+    # The highway demo keeps its scenario tables (nodes/highway_config.py) in the same file.
+    _only(data, {"zone", "round", "graph", "fleet", *HIGHWAY_TABLES}, name)
     zone = data.get("zone", {})
     rnd = data.get("round", {})
     graph = data.get("graph", {})
@@ -129,8 +135,8 @@ def parse(data: dict[str, Any], name: str = "<config>") -> ZoneConfig:
     if topology not in TOPOLOGIES:
         raise ConfigError(f"graph.topology: must be one of {TOPOLOGIES}, got {topology!r}")
     out_degree = _get(graph, "out_degree", int, "graph", 2)
-    if out_degree < 1:
-        raise ConfigError(f"graph.out_degree: must be >= 1, got {out_degree}")
+    if out_degree < (0 if topology == "bridge" else 1):
+        raise ConfigError(f"graph.out_degree: must be >= 1 (>= 0 for bridge), got {out_degree}")
     fleet_raw = data.get("fleet", [])
     if not isinstance(fleet_raw, list):
         raise ConfigError("fleet: must be an array of tables [[fleet]]")

@@ -1,0 +1,265 @@
+"""`mpccsas bridge`: the SUMO bridge node.
+
+It runs libsumo headless on configs/highway.toml. Each step it publishes the cars' positions and
+who participates (``mpccsas/<zone>/positions``: the launcher starts a vehicle process per
+participating car from it) and the directed V2V graph of the cars inside the base station's zone
+with an epoch id (``mpccsas/<zone>/graph``). It applies the speed each compliant car's own node
+adopted (``mpccsas/<zone>/advice/<id>``) and hands the car back to its driver when it leaves the
+zone. CO2, distance and travel time per car come from SUMO itself.
+
+Time: by default the simulation runs in lockstep with the protocol: a step waits for that
+step's round to finish (or time out) before the next one. ``--realtime`` steps on the wall clock
+instead and applies advice whenever it arrives. ``--no-advice`` runs the same traffic with no
+protocol at all (the baseline).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mpccsas.errors import ConfigError, MpccsasError
+from mpccsas.v2v import v2v_graph, zone_members
+
+from . import lifecycle, reports, topics, zconfig
+from .highway_config import HighwayConfig, load_highway_config
+from .keys import load
+from .output import write_json
+from .runtime import Item, NodeRuntime
+from .sumo_scenario import build_scenario
+from .sumo_sim import HighwaySim, StepState
+from .zone_config import load as load_zone
+
+ROUND_WAIT_S = 6.0
+"""Longest a lockstep step waits for its round (check-in + timeout + a re-run)."""
+ADVICE_GRACE_S = 1.0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    zconfig.add_zenoh_arguments(parser, listen=False, default_connect=[zconfig.DEFAULT_ROUTER_ENDPOINT])
+    parser.add_argument("--config", type=Path, default=Path("configs/highway.toml"), help="highway TOML")
+    parser.add_argument("--key", type=Path, default=None, help="the bridge's key file (not needed with --no-advice)")
+    parser.add_argument("--base-id", default="base")
+    parser.add_argument("--out", type=Path, required=True, help="where to write the run's JSON")
+    parser.add_argument("--duration", type=float, default=None, help="simulated seconds (default: config)")
+    parser.add_argument("--seed", type=int, default=None, help="SUMO and participation seed (default: config)")
+    parser.add_argument("--cache", type=Path, default=None, help="scenario cache folder")
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--no-advice", action="store_true", help="baseline: no protocol, nobody advised")
+    mode.add_argument("--realtime", action="store_true", help="step on the wall clock instead of lockstep")
+    parser.add_argument("--log-level", default="INFO")
+
+
+def radio_ranges(ids: list[str], cfg: HighwayConfig, seed: int) -> np.ndarray:
+    """Each car's radio range: fixed per car (a hash of its id and the seed), so it does not
+    depend on who else is on the road."""
+    spread = cfg.v2v.range_spread_m
+    out = np.empty(len(ids))
+    for i, vid in enumerate(ids):
+        h = hashlib.blake2b(f"{seed}/{vid}".encode(), digest_size=8).digest()
+        u = int.from_bytes(h, "little") / 2.0**64
+        out[i] = cfg.v2v.range_m + spread * (2.0 * u - 1.0)
+    return out
+
+
+@dataclass(slots=True)
+class StepRecord:
+    t_s: float
+    epoch: int
+    on_road: int
+    in_zone: int
+    round_id: int | None = None
+    status: str = "none"
+    members: int = 0
+    advised_kmh: float | None = None
+    applied: int = 0
+    wait_ms: float = 0.0
+
+
+@dataclass
+class Bridge:
+    sim: HighwaySim
+    cfg: HighwayConfig
+    seed: int
+    rt: NodeRuntime | None = None
+    base_id: str = "base"
+    timeline: list[StepRecord] = field(default_factory=list)
+    snapshot: dict[str, Any] | None = None
+    advice: dict[str, tuple[int, float]] = field(default_factory=dict)  # car -> (round, km/h)
+    reports: dict[int, dict[str, Any]] = field(default_factory=dict)  # epoch -> last report
+    in_zone_before: set[str] = field(default_factory=set)
+
+    # ---------------------------------------------------------------- per step
+    def observe(self, state: StepState, epoch: int) -> tuple[list[str], dict[str, tuple[str, ...]]]:
+        flags = self.sim.opt_in_flags()
+        cov = self.cfg.coverage
+        zone = list(zone_members(state.ids, state.x_m, cov.start_m, cov.end_m, flags))
+        index = {v: i for i, v in enumerate(state.ids)}
+        xs = np.array([state.x_m[index[v]] for v in zone])
+        graph = v2v_graph(zone, xs, radio_ranges(zone, self.cfg, self.seed)) if zone else {}
+        for gone in self.in_zone_before - set(zone):
+            self.sim.release(gone)
+            self.advice.pop(gone, None)
+        self.in_zone_before = set(zone)
+        if self.snapshot is None or len(zone) > len(self.snapshot["zone"]):
+            self.snapshot = {
+                "t_s": state.time_s, "ids": list(state.ids), "x_m": state.x_m.tolist(), "lane": state.lane.tolist(),
+                "zone": zone, "graph": {k: list(v) for k, v in graph.items()},
+            }  # fmt: skip
+        return zone, graph
+
+    def publish(self, state: StepState, epoch: int, zone: list[str], graph: dict[str, tuple[str, ...]]) -> None:
+        assert self.rt is not None
+        cov_end = self.cfg.coverage.end_m
+        flags = self.sim.opt_in_flags()
+        # Participants: opted-in cars on the road that have not passed the zone yet (checked in).
+        participants = {v: t for v, t, x in zip(state.ids, state.type_ids, state.x_m, strict=True)
+                        if flags.get(v) and x < cov_end}  # fmt: skip
+        ident = self.rt.keys.identity
+        positions = {"epoch": epoch, "t": state.time_s, "participants": participants,
+                     "x": dict(zip(state.ids, state.x_m.tolist(), strict=True))}  # fmt: skip
+        self.rt.publish(topics.positions(self.rt.zone), reports.pack(ident, positions))
+        body = {"epoch": epoch, "t": state.time_s, "members": zone, "out": {k: list(v) for k, v in graph.items()}}
+        self.rt.publish(topics.graph(self.rt.zone), reports.pack(ident, body))
+
+    def pump(self, timeout: float) -> None:
+        """Take reports and advice off the inbox for up to ``timeout`` s."""
+        assert self.rt is not None
+        deadline = time.monotonic() + timeout
+        while True:
+            item = self.rt.next_item(max(deadline - time.monotonic(), 0.0))
+            if item is None:
+                return
+            self._on_item(item)
+            if time.monotonic() >= deadline:
+                return
+
+    def _on_item(self, item: Item) -> None:
+        assert self.rt is not None
+        try:
+            claimed, _ = reports.unpack(item.payload)
+            self.rt.ensure_keys([claimed])
+            sender, body = reports.unpack(item.payload, self.rt.directory)
+        except MpccsasError as exc:
+            self.rt.reject(f"{item.key}: {exc}")
+            return
+        if item.tag == "report" and sender == self.base_id:
+            self.reports[int(body["epoch"])] = body
+        elif item.tag == "advice" and sender == topics.last_chunk(item.key):
+            self.advice[sender] = (int(body["r"]), float(body["speed"]))
+
+    def wait_round(self, epoch: int) -> dict[str, Any] | None:
+        """Lockstep: wait for this epoch's final report (ok or empty), then its members' advice."""
+        deadline = time.monotonic() + ROUND_WAIT_S
+        while time.monotonic() < deadline:
+            rep = self.reports.get(epoch)
+            if rep is not None and rep["status"] in ("ok", "empty"):
+                break
+            self.pump(min(0.05, max(deadline - time.monotonic(), 0.0)))
+        else:
+            return self.reports.get(epoch)
+        if rep["status"] == "ok":
+            members, rid = set(rep["members"]), int(rep["r"])
+            grace = time.monotonic() + ADVICE_GRACE_S
+            while time.monotonic() < grace and any(self.advice.get(m, (-1, 0.0))[0] != rid for m in members):
+                self.pump(0.02)
+        return rep
+
+    def apply(self, zone: list[str], rec: StepRecord) -> None:
+        by_speed: dict[float, list[str]] = {}
+        for vid in zone:
+            if vid in self.advice:
+                by_speed.setdefault(self.advice[vid][1], []).append(vid)
+        for kmh, ids in by_speed.items():
+            rec.applied += len(self.sim.apply_advice(ids, kmh / 3.6))
+        if by_speed:
+            rec.advised_kmh = max(by_speed, key=lambda k: len(by_speed[k]))
+
+
+def _summary(sim: HighwaySim) -> dict[str, Any]:
+    records = [
+        {"id": r.vehicle_id, "type": r.type_id, "class": r.emission_class, "co2_g": r.co2_g, "distance_m": r.distance_m,
+         "travel_time_s": r.travel_time_s, "opted_in": r.opted_in, "compliant": r.compliant}
+        for r in sim.records()
+    ]  # fmt: skip
+    return {"summary": sim.summary().as_dict(), "cars": records}
+
+
+def run(args: argparse.Namespace) -> int:
+    log = lifecycle.setup_logging(args.log_level, node="bridge")
+    lifecycle.install_signal_handlers()
+
+    def body() -> int:
+        cfg = load_highway_config(args.config)
+        scen = cfg.scenario
+        seed = scen.seed if args.seed is None else args.seed
+        duration = scen.duration_s if args.duration is None else args.duration
+        if not duration > 0:
+            raise ConfigError(f"--duration: must be > 0, got {duration}")
+        files = build_scenario(scen, args.cache or args.out.parent / "scenario-cache")
+        steps = round(duration / scen.step_length_s)
+        t0 = time.monotonic()
+        with HighwaySim(files, seed=seed, opt_in_rate=cfg.participation.opt_in_rate,
+                        compliance_rate=cfg.participation.compliance_rate) as sim:  # fmt: skip
+            bridge = Bridge(sim, cfg, seed, base_id=args.base_id)
+            if args.no_advice:
+                lifecycle.ready("bridge", mode="baseline", steps=steps)
+                for epoch in range(1, steps + 1):
+                    state = sim.step()
+                    zone, _ = bridge.observe(state, epoch)
+                    bridge.timeline.append(StepRecord(state.time_s, epoch, len(state.ids), len(zone)))
+                result = {"mode": "baseline", **_summary(sim)}
+            else:
+                result = _advised(args, bridge, steps, log)
+        result.update(
+            duration_s=duration,
+            seed=seed,
+            wall_s=time.monotonic() - t0,
+            snapshot=bridge.snapshot,
+            timeline=[asdict(r) for r in bridge.timeline],
+        )
+        write_json(args.out, result)
+        return 0
+
+    return lifecycle.run_node(body, log=log)
+
+
+def _advised(args: argparse.Namespace, bridge: Bridge, steps: int, log: Any) -> dict[str, Any]:
+    if args.key is None:
+        raise ConfigError("--key: the bridge needs its key file unless --no-advice")
+    keys = load(args.key)
+    zone_cfg = load_zone(args.config)
+    config = zconfig.build_config(zconfig.options_from_args(args, mode="client"))
+    with lifecycle.open_session(config) as session:
+        rt = NodeRuntime(session, zone_cfg.zone, keys, log)
+        bridge.rt = rt
+        rt.subscribe(topics.report(rt.zone), "report")
+        rt.subscribe(topics.advice(rt.zone), "advice")
+        rt.serve_certificate()  # the base and the launcher verify our graphs and positions
+        rt.ensure_keys([args.base_id])
+        lifecycle.ready("bridge", mode="realtime" if args.realtime else "lockstep", steps=steps, zone=rt.zone)
+        dt = bridge.cfg.scenario.step_length_s
+        next_wall = time.monotonic()
+        for epoch in range(1, steps + 1):
+            state = bridge.sim.step()
+            zone, graph = bridge.observe(state, epoch)
+            bridge.publish(state, epoch, zone, graph)
+            rec = StepRecord(state.time_s, epoch, len(state.ids), len(zone))
+            w0 = time.monotonic()
+            if args.realtime:
+                next_wall += dt
+                bridge.pump(max(next_wall - time.monotonic(), 0.0))
+            else:
+                rep = bridge.wait_round(epoch) if zone else None
+                if rep is not None:
+                    rec.status, rec.round_id, rec.members = rep["status"], int(rep["r"]), len(rep["members"])
+            rec.wait_ms = (time.monotonic() - w0) * 1e3
+            bridge.apply(zone, rec)
+            bridge.timeline.append(rec)
+    return {"mode": "realtime" if args.realtime else "lockstep", **_summary(bridge.sim), "rejected": rt.rejected}

@@ -1,0 +1,215 @@
+"""`mpccsas demo`: the closed-loop highway demo, the project's main job.
+
+Starts an embedded router, the base station (lockstep schedule), the dummy vehicle, the SUMO
+bridge and the launcher (this process), which starts one vehicle process per participating car
+when it checks in and stops it when it checks out. The same traffic (same seed) runs once
+without advice (the baseline) and once with it; SUMO measures the CO2 of both. Writes
+DIR/report.json and PNG plots, and prints a short summary.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+from mpccsas.emissions import CostModel
+from mpccsas.errors import ConfigError, MpccsasError
+
+from . import lifecycle, reports, zconfig
+from .demo_report import build_report, draw_plots
+from .fleet import BASE_ID, DUMMY_ID, Fleet
+from .highway_config import HighwayConfig, load_highway_config
+from .models import resolve_model
+from .observer import Observer
+from .output import console, write_json
+from .procs import Proc, free_port, spawn
+from .runtime import NodeRuntime
+from .zone_config import load as load_zone
+
+DEFAULT_DURATION_S = 300.0
+BRIDGE_ID = "bridge"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
+    parser.add_argument("--duration", type=float, default=DEFAULT_DURATION_S,
+                        help=f"simulated seconds (default {DEFAULT_DURATION_S:.0f})")  # fmt: skip
+    parser.add_argument("--seed", type=int, default=None, help="SUMO and participation seed (default: config)")
+    parser.add_argument("--config", type=Path, default=Path("configs/highway.toml"), help="highway TOML")
+    parser.add_argument("--realtime", action="store_true", help="step SUMO on the wall clock, not in lockstep")
+    parser.add_argument("--log-level", default="WARNING", help="log level of the launcher and the nodes")
+
+
+def type_models(cfg: HighwayConfig) -> dict[str, str]:
+    """Cost-model name per vehicle type: the class's SUMO curve, capped at the type's top speed
+    (a truck advised 130 km/h drives 90 and emits what it emits at 90)."""
+    out = {}
+    for t in cfg.scenario.vehicle_types:
+        cap = f"@{t.max_speed_kmh:g}" if t.max_speed_kmh is not None else ""
+        out[t.id] = f"sumo:{t.emission_class}{cap}"
+    return out
+
+
+def _run_child(argv: list[str], name: str, logs: Path, timeout: float) -> None:
+    proc = spawn([sys.executable, "-m", "nodes.cli", *argv], name, stderr_path=logs / f"{name}.log")
+    try:
+        code = proc.wait(timeout)
+    finally:
+        proc.stop()
+    if code != 0:
+        raise MpccsasError(
+            f"{name} failed with exit code {code}; see {logs / (name + '.log')}:\n{proc.stderr_tail(15)}"
+        )
+
+
+class Launcher:
+    """Keeps one vehicle process per participating car, from the bridge's positions."""
+
+    def __init__(self, fleet: Fleet, models: dict[str, str], rt: NodeRuntime) -> None:
+        self.fleet = fleet
+        self.models = models
+        self.rt = rt
+        self.running: set[str] = set()
+        self.epoch = 0
+        self.sim_t = 0.0
+        self.car_type: dict[str, str] = {}
+
+    def on_positions(self, payload: bytes) -> None:
+        try:
+            _, body = reports.unpack(payload, self.rt.directory)
+        except MpccsasError as exc:
+            self.rt.reject(f"positions: {exc}")
+            return
+        if body["epoch"] <= self.epoch:
+            return
+        self.epoch, self.sim_t = int(body["epoch"]), float(body["t"])
+        participants: dict[str, str] = body["participants"]
+        for vid in sorted(set(participants) - self.running):
+            self.car_type[vid] = participants[vid]
+            self.fleet.add_vehicle(vid, self.models[participants[vid]], wait=False)
+            self.running.add(vid)
+        for vid in sorted(self.running - set(participants)):
+            self.fleet.retire_vehicle(vid)
+            self.running.discard(vid)
+
+
+def run(args: argparse.Namespace) -> int:
+    log = lifecycle.setup_logging(args.log_level, node="demo")
+    cfg = load_highway_config(args.config)
+    zone = load_zone(args.config)
+    if zone.graph.topology != "bridge":
+        raise ConfigError(f"{args.config}: graph.topology must be 'bridge' for the demo")
+    if not args.duration > 0:
+        raise ConfigError(f"--duration: must be > 0, got {args.duration}")
+    seed = cfg.scenario.seed if args.seed is None else args.seed
+    out: Path = args.out
+    logs = out / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    t0 = time.monotonic()
+    models = type_models(cfg)
+    with console.status("computing the emission curves of the vehicle classes (SUMO emissionsMap)"):
+        cost_models: dict[str, CostModel] = {t: resolve_model(m) for t, m in models.items()}
+    steps = round(args.duration / cfg.scenario.step_length_s)
+    common = ["--config", str(args.config), "--duration", str(args.duration), "--seed", str(seed),
+              "--cache", str(out / "scenario-cache")]  # fmt: skip
+    with console.status(f"baseline: {args.duration:.0f} s of traffic with no advice"):
+        _run_child(
+            ["bridge", *common, "--no-advice", "--out", str(out / "baseline.json")], "bridge-baseline", logs, 600
+        )
+
+    lifecycle.install_signal_handlers()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router: Proc | None = None
+    fleet = Fleet(zone, args.config, [endpoint], out, zone.period_s, args.log_level)
+    bridge: Proc | None = None
+    try:
+        router = spawn([sys.executable, "-m", "nodes.cli", "router", "--listen", endpoint, "--log-level", "WARNING"],
+                       "router", stderr_path=logs / "router.log")  # fmt: skip
+        router.wait_ready(30)
+        schedule = ("--schedule", "period") if args.realtime else ("--schedule", "step")
+        fleet.start_services(min_members=1, extra_base_args=schedule)
+        bridge_key = fleet.provisioner.issue(BRIDGE_ID, "bridge")
+        config = zconfig.build_config(zconfig.client_options([endpoint]))
+        with lifecycle.open_session(config) as session:
+            rt = NodeRuntime(session, zone.zone, fleet.observer_keys(), log)
+            observer = Observer(rt, BASE_ID)
+            launcher = Launcher(fleet, models, rt)
+            rt.ensure_keys([BASE_ID, DUMMY_ID])
+            bridge_argv = ["bridge", *common, "--key", str(bridge_key), "--connect", endpoint,
+                           "--out", str(out / "advised.json"), "--log-level", args.log_level]  # fmt: skip
+            if args.realtime:
+                bridge_argv.append("--realtime")
+            bridge = spawn([sys.executable, "-m", "nodes.cli", *bridge_argv], BRIDGE_ID,
+                           stderr_path=logs / "bridge.log")  # fmt: skip
+            bridge.wait_ready(60)
+            rt.ensure_keys([BRIDGE_ID])
+            _drive(rt, observer, launcher, bridge, steps)
+            code = bridge.wait(30)
+            if code != 0:
+                raise MpccsasError(f"bridge failed ({code}); see {logs / 'bridge.log'}:\n{bridge.stderr_tail(15)}")
+            views = dict(observer.rounds)
+            car_type = dict(launcher.car_type)
+    except lifecycle.Terminated:
+        console.print("interrupted: stopping every process")
+        return 130
+    finally:
+        if bridge is not None:
+            bridge.stop()
+        fleet.stop()
+        if router is not None:
+            router.stop()
+    baseline = json.loads((out / "baseline.json").read_text())
+    advised = json.loads((out / "advised.json").read_text())
+    report = build_report(
+        scenario=str(args.config), cfg=cfg, zone=zone, seed=seed, duration=args.duration, baseline=baseline,
+        advised=advised, views=views, car_type=car_type, cost_models=cost_models, fleet=fleet,
+        wall_s=time.monotonic() - t0,
+    )  # fmt: skip
+    write_json(out / "report.json", report)
+    plots = draw_plots(report, baseline, advised, out)
+    _print_summary(report, out, plots)
+    return 0
+
+
+def _drive(rt: NodeRuntime, observer: Observer, launcher: Launcher, bridge: Proc, steps: int) -> None:
+    """The launcher's loop: start/stop vehicles, account rounds, show progress, until the bridge ends."""
+    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[info]}"),
+                  TimeElapsedColumn(), console=console) as progress:  # fmt: skip
+        task = progress.add_task("closed loop", total=steps, info="")
+        while bridge.returncode is None:
+            item = rt.next_item(0.1)
+            if item is None:
+                continue
+            if item.key.endswith("/positions"):
+                launcher.on_positions(item.payload)
+                ok = sum(1 for v in observer.rounds.values() if v.report and v.report["status"] == "ok")
+                info = f"t={launcher.sim_t:.0f}s vehicles={len(launcher.running)} rounds ok={ok}"
+                progress.update(task, completed=launcher.epoch, info=info)
+            else:
+                observer.handle(item)
+
+
+def _fmt(value: float | None, spec: str) -> str:
+    return "n/a" if value is None else format(value, spec)
+
+
+def _print_summary(report: dict[str, Any], out: Path, plots: list[Path]) -> None:
+    co2, tt, lat, acc = report["co2"], report["travel_time"], report["latency_ms"], report["accuracy"]
+    console.print(
+        f"[bold]CO2[/bold] {_fmt(co2['baseline_g_per_km'], '.1f')} -> {_fmt(co2['advised_g_per_km'], '.1f')} g/km "
+        f"({_fmt(co2['saving_pct'], '.1f')}% saved); mean travel time of completed trips "
+        f"{_fmt(tt['baseline_s'], '.0f')} -> {_fmt(tt['advised_s'], '.0f')} s"
+    )
+    console.print(
+        f"rounds {report['rounds']['completed']} ok / {report['rounds']['aborted']} aborted, "
+        f"latency p50 {lat['p50']:.1f} ms p99 {lat['p99']:.1f} ms, cost accuracy mean "
+        f"{100 * acc['mean_cost_accuracy']:.3f}% min {100 * acc['min_cost_accuracy']:.3f}%; "
+        f"vehicles checked in {report['vehicles']['checked_in']}, max members {report['vehicles']['max_members']}"
+    )
+    console.print(f"wrote {out / 'report.json'} and {len(plots)} plots in {report['wall_s']:.0f} s")

@@ -1,0 +1,182 @@
+"""The demo's evaluation (report.json) and plots, from the runs' JSON and the observed rounds.
+
+Accuracy is computed here, after the run, from the vehicles' own models (the same ones their
+processes used): for each completed round, the true continuous optimum s* of its member set
+against the advised speed s_hat: cost accuracy F(s*)/F(s_hat). Rounds whose members all have a
+zero curve (electric cars) have no meaningful ratio and are left out of it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from mpccsas.emissions import CostModel
+from mpccsas.optimum import continuous_optimum, cost_accuracy, grid_optimum, total_cost
+
+from .fleet import Fleet
+from .highway_config import HighwayConfig
+from .observer import RoundView
+from .zone_config import ZoneConfig
+
+
+def _pct(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q)) if values else float("nan")
+
+
+def _round_rows(views: dict[int, RoundView], car_type: dict[str, str], models: dict[str, CostModel],
+                zone: ZoneConfig) -> list[dict[str, Any]]:  # fmt: skip
+    rows = []
+    grid = zone.round.grid
+    for rid, v in sorted(views.items()):
+        rep = v.report
+        if rep is None or rep["status"] not in ("ok", "aborted"):
+            continue
+        members = list(rep["members"])
+        row: dict[str, Any] = {"round": rid, "status": rep["status"], "members": len(members), "epoch": rep["epoch"]}
+        if rep["status"] == "ok":
+            speeds = {round(v.advice[m]["speed"], 9) for m in members if m in v.advice}
+            row["advice_complete"] = set(v.advice) >= set(members)
+            row["advised_kmh"] = s_hat = speeds.pop() if len(speeds) == 1 else None
+            times = [v.advice[m]["t"] for m in members if m in v.advice]
+            row["latency_ms"] = (max(times) - rep["t_announce"]) * 1e3 if times else None
+            ms = [models[car_type[m]] for m in members if m in car_type]
+            if s_hat is not None and len(ms) == len(members):
+                row["oracle_kmh"] = grid_optimum(ms, grid)[1]
+                best = continuous_optimum(ms, grid.lo_kmh, grid.hi_kmh)
+                row["optimum_kmh"] = best.speed_kmh
+                if float(total_cost(ms, np.array([best.speed_kmh]))[0]) > 0:
+                    row["cost_accuracy"] = cost_accuracy(ms, s_hat, best.speed_kmh)
+            row["bytes"] = dict(v.bytes)
+        rows.append(row)
+    return rows
+
+
+def _co2_by_class(run: dict[str, Any]) -> dict[str, float | None]:
+    return {t: g["co2_g_per_km"] for t, g in run["summary"]["by_type"].items()}
+
+
+def build_report(*, scenario: str, cfg: HighwayConfig, zone: ZoneConfig, seed: int, duration: float,
+                 baseline: dict[str, Any], advised: dict[str, Any], views: dict[int, RoundView],
+                 car_type: dict[str, str], cost_models: dict[str, CostModel], fleet: Fleet,
+                 wall_s: float) -> dict[str, Any]:  # fmt: skip
+    rows = _round_rows(views, car_type, cost_models, zone)
+    ok = [r for r in rows if r["status"] == "ok"]
+    lat = [r["latency_ms"] for r in ok if r.get("latency_ms") is not None]
+    accs = [r["cost_accuracy"] for r in ok if "cost_accuracy" in r]
+    wrong = [r["round"] for r in ok if r.get("oracle_kmh") is not None and r["advised_kmh"] != r["oracle_kmh"]]
+    b, a = baseline["summary"]["total"], advised["summary"]["total"]
+    saving = 100.0 * (1.0 - a["co2_g_per_km"] / b["co2_g_per_km"]) if b["co2_g_per_km"] else float("nan")
+    return {
+        "scenario": scenario,
+        "duration_s": duration,
+        "seed": seed,
+        "mode": advised["mode"],
+        "vehicles": {
+            "checked_in": fleet.started_counts["vehicles"],
+            "checked_out": fleet.checked_out,
+            "max_members": max((r["members"] for r in ok), default=0),
+            "on_road_max": max((s["on_road"] for s in advised["timeline"]), default=0),
+        },
+        "rounds": {
+            "completed": len(ok),
+            "aborted": sum(1 for r in rows if r["status"] == "aborted"),
+            "not_matching_grid_oracle": len(wrong),
+        },
+        "latency_ms": {"p50": _pct(lat, 50), "p99": _pct(lat, 99), "max": max(lat, default=float("nan"))},
+        "accuracy": {
+            "mean_cost_accuracy": float(np.mean(accs)) if accs else float("nan"),
+            "min_cost_accuracy": float(np.min(accs)) if accs else float("nan"),
+            "rounds": len(accs),
+        },
+        "co2": {
+            "baseline_g_per_km": b["co2_g_per_km"],
+            "advised_g_per_km": a["co2_g_per_km"],
+            "saving_pct": saving,
+            "baseline_by_class": _co2_by_class(baseline),
+            "advised_by_class": _co2_by_class(advised),
+            "compliant_advised_g_per_km": advised["summary"]["compliant"]["co2_g_per_km"],
+        },
+        "travel_time": {"baseline_s": b["mean_travel_time_s"], "advised_s": a["mean_travel_time_s"]},
+        "bytes_per_round": {
+            k: float(np.mean([r["bytes"][k] for r in ok])) if ok else 0.0 for k in ("shares", "aggregates", "control")
+        },
+        "mask": zone.round.mask.value,
+        "wall_s": wall_s,
+        "rounds_detail": rows,
+    }
+
+
+def draw_plots(report: dict[str, Any], baseline: dict[str, Any], advised: dict[str, Any], out: Path) -> list[Path]:
+    paths = [out / "advice_over_time.png", out / "co2_by_class.png", out / "latency_hist.png", out / "snapshot.png"]
+    tl = advised["timeline"]
+    t = [s["t_s"] for s in tl]
+    fig, ax = plt.subplots(figsize=(9, 4))
+    ax.plot(t, [s["advised_kmh"] if s["advised_kmh"] is not None else np.nan for s in tl], "b-", label="advised speed")
+    ax.set_xlabel("simulated time (s)")
+    ax.set_ylabel("advised speed (km/h)", color="b")
+    ax2 = ax.twinx()
+    ax2.plot(t, [s["members"] for s in tl], "g-", alpha=0.6, label="round members")
+    ax2.plot(t, [s["in_zone"] for s in tl], "g:", alpha=0.6, label="opted-in cars in zone")
+    ax2.set_ylabel("cars", color="g")
+    ax2.legend(loc="lower right", fontsize=8)
+    ax.set_title("advised speed and members over time")
+    fig.tight_layout()
+    fig.savefig(paths[0], dpi=110)
+    plt.close(fig)
+
+    classes = sorted(report["co2"]["baseline_by_class"])
+    base = [report["co2"]["baseline_by_class"][c] or 0.0 for c in classes]
+    adv = [report["co2"]["advised_by_class"].get(c) or 0.0 for c in classes]
+    x = np.arange(len(classes))
+    fig, ax = plt.subplots(figsize=(8, 4))
+    ax.bar(x - 0.2, base, 0.4, label="baseline (no advice)")
+    ax.bar(x + 0.2, adv, 0.4, label="advised")
+    ax.set_xticks(x, classes)
+    ax.set_ylabel("CO2 (g/km)")
+    ax.set_yscale("symlog", linthresh=10)
+    ax.set_title(f"CO2 per km by vehicle class: {report['co2']['saving_pct']:.1f}% saved overall")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(paths[1], dpi=110)
+    plt.close(fig)
+
+    lat = [r["latency_ms"] for r in report["rounds_detail"] if r.get("latency_ms") is not None]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.hist(lat, bins=40, color="tab:purple")
+    ax.axvline(report["latency_ms"]["p50"], color="k", ls="--", label=f"p50 {report['latency_ms']['p50']:.1f} ms")
+    ax.set_xlabel("round latency: announce to the last member's advice (ms)")
+    ax.set_ylabel("rounds")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(paths[2], dpi=110)
+    plt.close(fig)
+
+    snap = advised.get("snapshot") or baseline.get("snapshot")
+    fig, ax = plt.subplots(figsize=(11, 3.5))
+    if snap:
+        pos = dict(zip(snap["ids"], zip(snap["x_m"], snap["lane"], strict=True), strict=True))
+        zone = set(snap["zone"])
+        for src, outs in snap["graph"].items():
+            for dst in outs:
+                (x0, y0), (x1, y1) = pos[src], pos[dst]
+                ax.annotate("", xy=(x1, y1), xytext=(x0, y0),
+                            arrowprops={"arrowstyle": "->", "alpha": 0.25, "lw": 0.6})  # fmt: skip
+        xs = [p[0] for p in pos.values()]
+        ys = [p[1] for p in pos.values()]
+        colours = ["tab:red" if v in zone else "tab:gray" for v in pos]
+        ax.scatter(xs, ys, c=colours, s=14, zorder=3)
+        ax.axvspan(report.get("coverage_start_m", 0), report.get("coverage_end_m", 0), alpha=0.05)
+        ax.set_title(f"t = {snap['t_s']:.0f} s: {len(zone)} members (red) and their V2V graph")
+    ax.set_xlabel("position along the highway (m)")
+    ax.set_ylabel("lane")
+    fig.tight_layout()
+    fig.savefig(paths[3], dpi=110)
+    plt.close(fig)
+    return paths
