@@ -108,6 +108,8 @@ def build_report(*, scenario: str, cfg: HighwayConfig, zone: ZoneConfig, seed: i
             k: float(np.mean([r["bytes"][k] for r in ok])) if ok else 0.0 for k in ("shares", "aggregates", "control")
         },
         "mask": zone.round.mask.value,
+        "coverage_m": [cfg.coverage.start_m, cfg.coverage.end_m],
+        "lanes": cfg.scenario.road.lanes,
         "wall_s": wall_s,
         "rounds_detail": rows,
     }
@@ -135,13 +137,15 @@ def draw_plots(report: dict[str, Any], baseline: dict[str, Any], advised: dict[s
     base = [report["co2"]["baseline_by_class"][c] or 0.0 for c in classes]
     adv = [report["co2"]["advised_by_class"].get(c) or 0.0 for c in classes]
     x = np.arange(len(classes))
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig, ax = plt.subplots(figsize=(8, 4.5))
     ax.bar(x - 0.2, base, 0.4, label="baseline (no advice)")
     ax.bar(x + 0.2, adv, 0.4, label="advised")
+    for i, (b0, a0) in enumerate(zip(base, adv, strict=True)):
+        label = f"{100 * (a0 / b0 - 1):+.1f}%" if b0 > 0 else "0 g/km"
+        ax.text(i, max(b0, a0) * 1.02 + 5, label, ha="center", fontsize=9)
     ax.set_xticks(x, classes)
-    ax.set_ylabel("CO2 (g/km)")
-    ax.set_yscale("symlog", linthresh=10)
-    ax.set_title(f"CO2 per km by vehicle class: {report['co2']['saving_pct']:.1f}% saved overall")
+    ax.set_ylabel("CO2 (g/km), measured by SUMO")
+    ax.set_title(f"CO2 per km by vehicle class: {report['co2']['saving_pct']:.1f}% saved over all cars")
     ax.legend()
     fig.tight_layout()
     fig.savefig(paths[1], dpi=110)
@@ -172,9 +176,11 @@ def draw_plots(report: dict[str, Any], baseline: dict[str, Any], advised: dict[s
         ys = [p[1] for p in pos.values()]
         colours = ["tab:red" if v in zone else "tab:gray" for v in pos]
         ax.scatter(xs, ys, c=colours, s=14, zorder=3)
-        ax.axvspan(report.get("coverage_start_m", 0), report.get("coverage_end_m", 0), alpha=0.05)
-        ax.set_title(f"t = {snap['t_s']:.0f} s: {len(zone)} members (red) and their V2V graph")
+        ax.axvspan(report["coverage_m"][0], report["coverage_m"][1], alpha=0.06, label="base station zone")
+        ax.set_title(f"t = {snap['t_s']:.0f} s: {len(zone)} opted-in cars in the zone (red) and who hears whom")
+        ax.legend(loc="upper right", fontsize=8)
     ax.set_xlabel("position along the highway (m)")
+    ax.set_yticks(range(report["lanes"]))
     ax.set_ylabel("lane")
     fig.tight_layout()
     fig.savefig(paths[3], dpi=110)
