@@ -109,6 +109,7 @@ class FakeLink:
                 else:
                     outputs = self.participants[recipient].handle(message, now, sender)
             except MpccsasError as exc:
-                outcome.rejected.append(Rejected(-1, recipient, str(exc)))
+                # Round and sender of a frame that failed to decode are unknown: -1 and "?".
+                outcome.rejected.append(Rejected(-1, "?", f"at {recipient}: {exc}"))
                 continue
             self._emit(recipient, outputs, outcome)

@@ -220,7 +220,7 @@ class BaseNode:
             elif isinstance(o, MESSAGE_TYPES):
                 if isinstance(o, Announce):
                     self.timing.announce_wall = time.time()
-                self.rt.send(o, self.rt.keys.identity.node_id)
+                self.rt.send(o)
 
     def _report(self, round_id: int, status: str, members: tuple[str, ...], *, reason: str, wire_index: int) -> None:
         a = self.machine.current

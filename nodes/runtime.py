@@ -8,9 +8,10 @@ core's state machine and publishes what comes back. One loop per process, no loc
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -18,7 +19,7 @@ import zenoh
 
 from mpccsas import certs
 from mpccsas.auth import KeyDirectory, Keyring
-from mpccsas.errors import MpccsasError
+from mpccsas.errors import ConfigError, MpccsasError
 from mpccsas.messages import Abort, Aggregate, Announce, Message, Result, Share
 
 from . import topics
@@ -26,6 +27,27 @@ from .keys import NodeKeys
 
 MSGPACK = zenoh.Encoding("application/msgpack")
 CERT_FETCH_TIMEOUT_S = 2.0
+EXPRESS_ENV = "MPCCSAS_ZENOH_EXPRESS"
+"""Environment variable that sets the ``express`` flag of every publisher a node declares:
+``1``/``true``/``yes``/``on`` (the default when unset: send each message at once, no batching)
+or ``0``/``false``/``no``/``off``. An environment variable rather than a flag so that every node
+kind, and the launchers that start them, pick it up without new options (``mpccsas bench``
+compares the two)."""
+_TRUE, _FALSE = frozenset({"1", "true", "yes", "on"}), frozenset({"0", "false", "no", "off"})
+
+
+def express_from_env(environ: Mapping[str, str] = os.environ) -> bool:
+    """The publishers' express flag from :data:`EXPRESS_ENV` in ``environ`` (True when unset).
+
+    Raises:
+        ConfigError: the variable is set to anything but one of the accepted spellings.
+    """
+    raw = environ.get(EXPRESS_ENV)
+    if raw is None or raw.strip().lower() in _TRUE:
+        return True
+    if raw.strip().lower() in _FALSE:
+        return False
+    raise ConfigError(f"{EXPRESS_ENV}: must be 1/true/yes/on or 0/false/no/off, got {raw!r}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -40,8 +62,13 @@ class Item:
 class NodeRuntime:
     """The shell around one state machine: inbox, publishers, cert exchange."""
 
-    def __init__(self, session: zenoh.Session, zone: str, keys: NodeKeys, log: logging.Logger) -> None:
+    def __init__(
+        self, session: zenoh.Session, zone: str, keys: NodeKeys, log: logging.Logger, *, express: bool | None = None
+    ) -> None:
+        """``express``: the publishers' express flag; None reads :data:`EXPRESS_ENV` (ConfigError
+        if it is malformed)."""
         self.session = session
+        self.express = express_from_env() if express is None else express
         self.zone = zone
         self.keys = keys
         self.log = log
@@ -133,12 +160,12 @@ class NodeRuntime:
         pub = self._publishers.get(key)
         if pub is None:
             pub = self.session.declare_publisher(
-                key, encoding=MSGPACK, congestion_control=zenoh.CongestionControl.BLOCK, express=True
+                key, encoding=MSGPACK, congestion_control=zenoh.CongestionControl.BLOCK, express=self.express
             )
             self._publishers[key] = pub
         pub.put(data)
 
-    def send(self, message: Message, base_id: str) -> int:
+    def send(self, message: Message) -> int:
         """Route a core message to its topic; returns the bytes put on the wire."""
         data = self.keyring.pack(message)
         if isinstance(message, Share):

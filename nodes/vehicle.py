@@ -84,7 +84,7 @@ class ParticipantNode:
             elif isinstance(o, Rejected):
                 self.rt.reject(f"early share from {o.sender}: {o.reason}")
             elif isinstance(o, MESSAGE_TYPES):
-                self.rt.send(o, self.base_id)
+                self.rt.send(o)
 
     def on_tick(self) -> float:
         now = time.monotonic()
