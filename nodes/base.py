@@ -78,8 +78,13 @@ def build_graph(members: list[str], cfg: GraphConfig, round_hint: int, bridge: d
 
 @dataclass(slots=True)
 class _Timing:
+    """Per-round bookkeeping for the report: when it was announced, bytes in and out."""
+
     announce_wall: float = 0.0
     epoch: int = 0
+    aggregate_bytes: int = 0
+    control_bytes: int = 0
+    round_id: int = -1
 
 
 @dataclass(slots=True)
@@ -108,6 +113,8 @@ class BaseNode:
         elif item.tag == "aggregate":
             decoded = self.rt.decode(item)
             if decoded is not None:
+                if getattr(decoded[1], "round_id", None) == self.timing.round_id:
+                    self.timing.aggregate_bytes += len(item.payload)
                 sender, message = decoded
                 try:
                     self._emit(self.machine.handle(message, time.monotonic(), sender))
@@ -203,7 +210,7 @@ class BaseNode:
         except MpccsasError as exc:
             self.rt.log.error("cannot start a round: %s", exc)
             return
-        self.timing = _Timing(time.time(), self.bridge_epoch)
+        self.timing = _Timing(time.time(), self.bridge_epoch, round_id=rid)
         self._emit(outputs)
 
     def _emit(self, outputs: list[Output]) -> None:
@@ -220,7 +227,7 @@ class BaseNode:
             elif isinstance(o, MESSAGE_TYPES):
                 if isinstance(o, Announce):
                     self.timing.announce_wall = time.time()
-                self.rt.send(o)
+                self.timing.control_bytes += self.rt.send(o)
 
     def _report(self, round_id: int, status: str, members: tuple[str, ...], *, reason: str, wire_index: int) -> None:
         a = self.machine.current
@@ -228,6 +235,7 @@ class BaseNode:
             "r": round_id, "status": status, "members": list(members), "reason": reason, "idx": wire_index,
             "t_announce": self.timing.announce_wall, "t_end": time.time(), "epoch": self.timing.epoch,
             "M": a.grid_m if a is not None else 0, "dummy": a.dummy if a is not None else None,
+            "aggregate_bytes": self.timing.aggregate_bytes, "control_bytes": self.timing.control_bytes,
         }  # fmt: skip
         self.rt.publish(topics.report(self.rt.zone), reports.pack(self.rt.keys.identity, body))
 

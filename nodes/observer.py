@@ -1,8 +1,12 @@
-"""The launcher's view of a zone: round reports, the advice vehicles adopted, wire bytes.
+"""The launcher's view of a zone: round reports, the advice vehicles adopted, bytes per round.
 
-The observer is a zenoh client with its own (observer) certificate. It subscribes to
-``mpccsas/<zone>/**``, so like the router it sees every payload: sealed shares stay opaque to
-it, which is the point. It verifies the signatures of reports and advice before using them.
+The observer is a zenoh client with its own (observer) certificate; it verifies the signatures
+of reports and advice before using them. Bytes per round come from the nodes themselves (the
+base reports aggregate and control bytes, each vehicle the bytes of the shares it put), so the
+observer does not have to receive every share. With ``sniff=True`` it subscribes to
+``mpccsas/<zone>/**`` instead and, like the router, sees every payload (sealed shares stay
+opaque) and counts the bytes on the wire itself; that doubles the router's traffic, so
+latency measurements leave it off.
 """
 
 from __future__ import annotations
@@ -44,13 +48,18 @@ class RoundView:
 
 
 class Observer:
-    def __init__(self, rt: NodeRuntime, base_id: str) -> None:
+    def __init__(self, rt: NodeRuntime, base_id: str, *, sniff: bool = False) -> None:
         self.rt = rt
         self.base_id = base_id
+        self.sniff = sniff
         self.rounds: dict[int, RoundView] = {}
         self.advice_by_vehicle: dict[str, dict[str, Any]] = {}
         self.rejected: defaultdict[str, int] = defaultdict(int)
-        rt.subscribe(f"{topics.zone_root(rt.zone)}/**", "zone")
+        if sniff:
+            rt.subscribe(f"{topics.zone_root(rt.zone)}/**", "zone")
+        else:
+            rt.subscribe(topics.report(rt.zone), "report")
+            rt.subscribe(topics.advice(rt.zone), "advice")
 
     def view(self, round_id: int) -> RoundView:
         v = self.rounds.get(round_id)
@@ -98,6 +107,15 @@ class Observer:
                 v = self.view(int(body["r"]))
                 v.report = body
                 v.reported_at = time.monotonic()
+                if not self.sniff:
+                    v.bytes["aggregates"] = int(body.get("aggregate_bytes", 0))
+                    v.bytes["control"] = int(body.get("control_bytes", 0))
+                    v.messages["aggregates"] = len(body["members"]) + (1 if body.get("dummy") else 0)
+                    v.messages["control"] = 2 if body["status"] in ("ok", "aborted") else 0
             elif what == "advice" and sender == topics.last_chunk(item.key):
-                self.view(int(body["r"])).advice[sender] = body
+                v = self.view(int(body["r"]))
+                if sender not in v.advice and not self.sniff:
+                    v.bytes["shares"] += int(body.get("share_bytes", 0))
+                    v.messages["shares"] += int(body.get("share_count", 0))
+                v.advice[sender] = body
                 self.advice_by_vehicle[sender] = body

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from mpccsas.errors import ConfigError, MpccsasError
 from mpccsas.events import Advice, Output, Rejected, RoundFailed
-from mpccsas.messages import MESSAGE_TYPES, Announce, Message
+from mpccsas.messages import MESSAGE_TYPES, Announce, Message, Share
 from mpccsas.sharing import bytes_source
 from mpccsas.vehicle import VehicleMachine, _Participant
 
@@ -52,6 +52,7 @@ class ParticipantNode:
         self.machine = machine
         self.base_id = base_id
         self.me = rt.keys.identity.node_id
+        self.shares_put: dict[int, tuple[int, int]] = {}  # round -> (shares, bytes) we put
 
     def on_item(self, item: Item) -> None:
         decoded = self.rt.decode(item)
@@ -77,14 +78,21 @@ class ParticipantNode:
     def emit(self, outputs: list[Output], t_wall: float) -> None:
         for o in outputs:
             if isinstance(o, Advice):
-                body = {"r": o.round_id, "speed": o.speed_kmh, "idx": o.grid_index, "t": t_wall}
+                count, size = self.shares_put.pop(o.round_id, (0, 0))
+                body = {"r": o.round_id, "speed": o.speed_kmh, "idx": o.grid_index, "t": t_wall,
+                        "share_count": count, "share_bytes": size}  # fmt: skip
                 self.rt.publish(topics.advice(self.rt.zone, self.me), reports.pack(self.rt.keys.identity, body))
             elif isinstance(o, RoundFailed):
                 self.rt.log.info("round %d failed: %s", o.round_id, o.reason)
             elif isinstance(o, Rejected):
                 self.rt.reject(f"early share from {o.sender}: {o.reason}")
             elif isinstance(o, MESSAGE_TYPES):
-                self.rt.send(o)
+                sent = self.rt.send(o)
+                if isinstance(o, Share):
+                    if len(self.shares_put) > 64:  # rounds that never completed
+                        self.shares_put.clear()
+                    count, size = self.shares_put.get(o.round_id, (0, 0))
+                    self.shares_put[o.round_id] = (count + 1, size + sent)
 
     def on_tick(self) -> float:
         now = time.monotonic()
