@@ -186,6 +186,11 @@ class TabulatedCost:
         return cls(name, tuple(float(x) for x in s), tuple(float(x) for x in c))
 
     @property
+    def breakpoints(self) -> tuple[float, ...]:
+        """Where the curve may bend: a piecewise-linear sum attains its minimum at one of these."""
+        return self.speeds_kmh
+
+    @property
     def differentiable(self) -> bool:
         return False
 
@@ -309,6 +314,11 @@ class StepCost:
 
     def __post_init__(self) -> None:
         _require_finite(self.name, threshold_kmh=self.threshold_kmh, jump=self.jump)
+
+    @property
+    def breakpoints(self) -> tuple[float, ...]:
+        """The jump: the cheap side of it is a candidate minimum."""
+        return (self.threshold_kmh,)
 
     @property
     def differentiable(self) -> bool:

@@ -72,7 +72,8 @@ def continuous_optimum(
 ) -> Optimum:
     """The global minimiser of ``F`` over ``[lo_kmh, hi_kmh]``.
 
-    Method: evaluate ``F`` at ``scan_points`` evenly spaced speeds, take the ``refine`` lowest
+    Method: evaluate ``F`` at ``scan_points`` evenly spaced speeds (plus any ``breakpoints`` the
+    models declare: table knots, jumps), take the ``refine`` lowest
     local minima of the scan, and refine each with a bounded Brent search between its two scan
     neighbours. The best point ever evaluated wins, so the result is never worse than the scan,
     and a jump (discontinuous cost) or a second basin (non-convex cost) cannot mislead it beyond
@@ -87,7 +88,11 @@ def continuous_optimum(
         raise ConfigError(f"scan_points: must be >= 3, got {scan_points}")
     if refine < 1:
         raise ConfigError(f"refine: must be >= 1, got {refine}")
-    xs = np.linspace(lo_kmh, hi_kmh, scan_points)
+    # Models may name breakpoints (table knots, jumps); scanning them too makes the minimum of a
+    # piecewise-linear sum exact instead of a refinement that stops a hair away from the knot.
+    knots = [float(k) for m in models for k in getattr(m, "breakpoints", ()) if lo_kmh <= k <= hi_kmh]
+    xs = np.union1d(np.linspace(lo_kmh, hi_kmh, scan_points), knots)
+    scan_points = xs.size
     fs = total_cost(models, xs)
     if not np.all(np.isfinite(fs)):
         raise CostModelError("the summed cost is not finite on the interval")
