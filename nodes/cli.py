@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "vehicle": ("vehicle", "run a vehicle node"),
     "dummy": ("dummy", "run the dummy-vehicle node"),
     "bridge": ("bridge", "run the SUMO bridge node"),
+    "keys": ("keys_cmd", "provision key files for a fleet (CA, base, dummy, vehicles) into a folder"),
 }
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_UNREACHABLE, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
