@@ -80,6 +80,7 @@ class StepRecord:
     advised_kmh: float | None = None
     applied: int = 0
     wait_ms: float = 0.0
+    compliant_speed_error_kmh: float | None = None
 
 
 @dataclass
@@ -113,6 +114,14 @@ class Bridge:
                 "zone": zone, "graph": {k: list(v) for k, v in graph.items()},
             }  # fmt: skip
         return zone, graph
+
+    def speed_error(self, state: StepState) -> float | None:
+        """Mean |speed - advised speed| (km/h) over the cars that held advice during the step
+        just done (only compliant cars ever hold it); None if none did. Call it before
+        :meth:`observe`, which releases the cars that left the zone."""
+        errors = [abs(v - a) for vid, v in zip(state.ids, state.speed_mps.tolist(), strict=True)
+                  if (a := self.sim.advised_speed(vid)) is not None]  # fmt: skip
+        return 3.6 * sum(errors) / len(errors) if errors else None
 
     def publish(self, state: StepState, epoch: int, zone: list[str], graph: dict[str, tuple[str, ...]]) -> None:
         assert self.rt is not None
@@ -248,9 +257,10 @@ def _advised(args: argparse.Namespace, bridge: Bridge, steps: int, log: Any) -> 
         next_wall = time.monotonic()
         for epoch in range(1, steps + 1):
             state = bridge.sim.step()
+            error = bridge.speed_error(state)
             zone, graph = bridge.observe(state, epoch)
             bridge.publish(state, epoch, zone, graph)
-            rec = StepRecord(state.time_s, epoch, len(state.ids), len(zone))
+            rec = StepRecord(state.time_s, epoch, len(state.ids), len(zone), compliant_speed_error_kmh=error)
             w0 = time.monotonic()
             if args.realtime:
                 next_wall += dt

@@ -21,7 +21,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from mpccsas.emissions import CostModel
 from mpccsas.errors import ConfigError, MpccsasError
 
-from . import lifecycle, reports, zconfig
+from . import lifecycle, reports, topics, zconfig
 from .demo_report import build_report, draw_plots
 from .fleet import BASE_ID, DUMMY_ID, Fleet
 from .highway_config import HighwayConfig, load_highway_config
@@ -79,6 +79,8 @@ class Launcher:
         self.epoch = 0
         self.sim_t = 0.0
         self.car_type: dict[str, str] = {}
+        # Its own subscription: the observer only subscribes to reports and advice.
+        rt.subscribe(topics.positions(rt.zone), "positions")
 
     def on_positions(self, payload: bytes) -> None:
         try:
@@ -118,17 +120,18 @@ def run(args: argparse.Namespace) -> int:
     steps = round(args.duration / cfg.scenario.step_length_s)
     common = ["--config", str(args.config), "--duration", str(args.duration), "--seed", str(seed),
               "--cache", str(out / "scenario-cache")]  # fmt: skip
-    with console.status(f"baseline: {args.duration:.0f} s of traffic with no advice"):
-        _run_child(
-            ["bridge", *common, "--no-advice", "--out", str(out / "baseline.json")], "bridge-baseline", logs, 600
-        )
-
+    # Before the first child: children run in their own process groups, so a stop signal that
+    # killed this process outright would leave them running (the baseline bridge included).
     lifecycle.install_signal_handlers()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router: Proc | None = None
     fleet = Fleet(zone, args.config, [endpoint], out, zone.period_s, args.log_level)
     bridge: Proc | None = None
     try:
+        with console.status(f"baseline: {args.duration:.0f} s of traffic with no advice"):
+            _run_child(
+                ["bridge", *common, "--no-advice", "--out", str(out / "baseline.json")], "bridge-baseline", logs, 600
+            )
         router = spawn([sys.executable, "-m", "nodes.cli", "router", "--listen", endpoint, "--log-level", "WARNING"],
                        "router", stderr_path=logs / "router.log")  # fmt: skip
         router.wait_ready(30)
@@ -186,7 +189,7 @@ def _drive(rt: NodeRuntime, observer: Observer, launcher: Launcher, bridge: Proc
             item = rt.next_item(0.1)
             if item is None:
                 continue
-            if item.key.endswith("/positions"):
+            if item.tag == "positions":
                 launcher.on_positions(item.payload)
                 ok = sum(1 for v in observer.rounds.values() if v.report and v.report["status"] == "ok")
                 info = f"t={launcher.sim_t:.0f}s vehicles={len(launcher.running)} rounds ok={ok}"

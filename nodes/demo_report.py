@@ -39,7 +39,8 @@ def _round_rows(views: dict[int, RoundView], car_type: dict[str, str], models: d
         if rep is None or rep["status"] not in ("ok", "aborted"):
             continue
         members = list(rep["members"])
-        row: dict[str, Any] = {"round": rid, "status": rep["status"], "members": len(members), "epoch": rep["epoch"]}
+        row: dict[str, Any] = {"round": rid, "status": rep["status"], "members": len(members),
+                               "member_ids": members, "epoch": rep["epoch"]}  # fmt: skip
         if rep["status"] == "ok":
             speeds = {round(v.advice[m]["speed"], 9) for m in members if m in v.advice}
             row["advice_complete"] = set(v.advice) >= set(members)
@@ -111,6 +112,7 @@ def build_report(*, scenario: str, cfg: HighwayConfig, zone: ZoneConfig, seed: i
         "coverage_m": [cfg.coverage.start_m, cfg.coverage.end_m],
         "lanes": cfg.scenario.road.lanes,
         "wall_s": wall_s,
+        "car_type": dict(sorted(car_type.items())),
         "rounds_detail": rows,
     }
 
