@@ -24,6 +24,7 @@ from .events import Decided, Output, Phase, RoundFailed
 from .graph import Digraph
 from .grid import SpeedGrid
 from .messages import Abort, Aggregate, Announce, AnyVec, Arithmetic, MaskMode, Message, Result, kind_of
+from .optimum import argmin_highest
 from .vehicle import mask_bound
 
 
@@ -51,6 +52,8 @@ class RoundParams:
             raise ConfigError(f"timeout_s must be > 0, got {self.timeout_s}")
         if not (self.cost_bound > 0 and np.isfinite(self.cost_bound)):
             raise ConfigError(f"cost_bound must be > 0, got {self.cost_bound}")
+        if self.mask is MaskMode.GROUP_PERMUTED and self.arithmetic is not Arithmetic.RING:
+            raise ConfigError("mask group-permuted needs arithmetic ring (its tie-break is exact integer arithmetic)")
 
 
 @dataclass(slots=True)
@@ -203,7 +206,9 @@ class BaseStationMachine:
         a = r.announce
         total = self._total(r)
         # In the ring the masked aggregate is a signed (two's complement) fixed-point vector.
-        index = int(np.argmin(total.view(np.int64) if a.arithmetic is Arithmetic.RING else total))
+        # Ties go to the highest position; a permuted round has none (the members' tie-break
+        # term makes every entry distinct and encodes the highest-speed rule).
+        index = argmin_highest(total.view(np.int64) if a.arithmetic is Arithmetic.RING else total)
         r.phase = Phase.DONE
         return [Result(a.round_id, index, a.members), Decided(a.round_id, index, a.members)]
 

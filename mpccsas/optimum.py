@@ -125,12 +125,19 @@ def continuous_optimum(
 def grid_optimum(models: Sequence[CostModel], grid: SpeedGrid) -> tuple[int, float]:
     """``(index, speed)`` of the arg-min of ``F`` on ``grid.speeds()``.
 
-    This is the answer the protocol must reproduce exactly. On ties the lowest index wins
-    (``np.argmin``'s rule, the one the base station must apply too).
+    This is the answer the protocol must reproduce exactly. On ties the **highest** index wins
+    (:func:`argmin_highest`, the base station's rule): when the group is indifferent, as for a
+    zero-CO2 electric car or a truck capped below the grid's top, nobody is slowed for nothing.
     """
     speeds = grid.speeds()
-    index = int(np.argmin(total_cost(models, speeds)))
+    index = argmin_highest(total_cost(models, speeds))
     return index, float(speeds[index])
+
+
+def argmin_highest(values: NDArray[np.float64] | NDArray[np.int64]) -> int:
+    """The index of the minimum, the last one on ties."""
+    v = np.asarray(values)
+    return int(v.size - 1 - np.argmin(v[::-1]))
 
 
 def speed_accuracy(s_hat: float, s_star: float) -> float:

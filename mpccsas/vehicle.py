@@ -61,10 +61,27 @@ def round_mask(announce: Announce, group_secret: bytes | None) -> masks.Mask:
 
 
 def mask_bound(announce: Announce) -> float:
-    """The largest |masked cost| any member may contribute in this round."""
+    """The largest |masked cost| any member may contribute in this round, in cost units (for a
+    permuted round including the tie-break scale, so the ring check covers it)."""
     if announce.mask is MaskMode.AFFINE:
         return masks.AffineMap(announce.affine_a, announce.affine_b).bound(announce.cost_bound)
-    return masks.max_mask_bound(announce.cost_bound)
+    bound = masks.max_mask_bound(announce.cost_bound)
+    if announce.mask is MaskMode.GROUP_PERMUTED:
+        bound = (bound + 1.0) * masks.tiebreak_scale(len(announce.members), announce.grid_m)
+    return bound
+
+
+def encode_masked(announce: Announce, mask: masks.Mask, values: F64) -> NDArray[np.uint64]:
+    """A member's ring vector for the round: mask, fixed-point encode and, for a permuted round,
+    the exact tie-break (masks.tiebreak_scale), then the permutation."""
+    fixed = ring.FixedPoint(announce.frac_bits)
+    if announce.mask is not MaskMode.GROUP_PERMUTED:
+        return fixed.encode(mask.apply(values))
+    encoded = fixed.encode(mask.affine.apply(values))
+    scale = np.uint64(masks.tiebreak_scale(len(announce.members), announce.grid_m))
+    tied = encoded * scale + masks.tiebreak_terms(announce.grid_m)  # exact in Z_2^64
+    assert mask.permutation is not None
+    return tied[mask.permutation]
 
 
 @dataclass(slots=True)
@@ -325,15 +342,14 @@ class VehicleMachine(_Participant):
                 round_id=a.round_id, sender=self.node_id, phase=r.phase.value,
             )  # fmt: skip
         r.mask = round_mask(a, self._group_secret)
-        masked = r.mask.apply(values)
         outs = a.out_of(self.node_id)
         k = len(outs) + 1
         shares: list[AnyVec]
         if a.arithmetic is Arithmetic.RING:
-            fixed = ring.FixedPoint(a.frac_bits)
-            ring.check_capacity(fixed, max_abs_value=mask_bound(a), parties=len(a.contributors))
-            shares = sharing.split(fixed.encode(masked), k, self._draw)
+            ring.check_capacity(ring.FixedPoint(a.frac_bits), max_abs_value=mask_bound(a), parties=len(a.contributors))
+            shares = sharing.split(encode_masked(a, r.mask, values), k, self._draw)
         else:
+            masked = r.mask.apply(values)
             if self._real_rng is None:
                 raise LocalProtocolError("real-valued splitting needs real_rng", round_id=a.round_id,
                                          sender=self.node_id, phase=r.phase.value)  # fmt: skip

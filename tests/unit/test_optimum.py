@@ -100,7 +100,8 @@ def test_boundary_optima_and_ties() -> None:
     assert continuous_optimum([rising], 5.0, 140.0).speed_kmh == pytest.approx(5.0)
     flat = CallableCost("flat", lambda s: np.full_like(s, 3.0))
     assert continuous_optimum([flat], 5.0, 140.0).speed_kmh == 5.0
-    assert grid_optimum([flat], SpeedGrid()) == (0, 5.0)
+    # on the grid the protocol's tie rule applies: the highest speed among equals
+    assert grid_optimum([flat], SpeedGrid()) == (99, 140.0)
 
 
 def test_grid_optimum_matches_a_direct_argmin() -> None:

@@ -287,3 +287,31 @@ def test_capacity_is_checked_before_announcing() -> None:
     base = BaseStationMachine("base", RoundParams(frac_bits=40, cost_bound=1e9))
     with pytest.raises(MpccsasError, match="overflow"):
         base.start_round(["a", "b"], Digraph.ring(["a", "b"]), 0.0)
+
+
+@pytest.mark.parametrize("mask", [MaskMode.AFFINE, MaskMode.GROUP, MaskMode.GROUP_PERMUTED])
+@pytest.mark.parametrize("seed", range(4))
+def test_ties_go_to_the_highest_speed_in_every_mask_mode(mask: MaskMode, seed: int) -> None:
+    """A zero-CO2 car alone, or trucks whose curve is flat above their cap: the group is
+    indifferent, and the advice must be the oracle's (highest tied speed), not a random one."""
+    zero = CallableCost("bev", lambda s: np.zeros_like(s))
+    capped = CallableCost("truck", lambda s: np.where(s > 90.0, 1000.0, 1000.0 + (90.0 - s)))
+    for fleet in ([("bev", zero)], [("t1", capped), ("t2", capped)], [("bev", zero), ("t1", capped)]):
+        ids = [v for v, _ in fleet]
+        grid = SpeedGrid(5.0, 140.0, 28)
+        link, _, _ = build(fleet, RoundParams(grid=grid, mask=mask), seed=seed)
+        outcome = link.run_round(ids, Digraph.ring(ids) if len(ids) > 1 else Digraph.from_edges(ids, {}))
+        want = grid_optimum([m for _, m in fleet], grid)
+        assert want[1] == 140.0
+        assert {a.grid_index for a in outcome.advice.values()} == {want[0]}, (mask, ids)
+
+
+def test_permuted_tiebreak_is_counted_in_the_capacity_check() -> None:
+    """The tie-break multiplies encoded costs by members * M: a configuration that fits without
+    it may not fit with it, and the base station must refuse it before announcing."""
+    ids = [f"v{i}" for i in range(50)]
+    ok = BaseStationMachine("base", RoundParams(mask=MaskMode.GROUP, cost_bound=1e8, frac_bits=16))
+    ok.start_round(ids, Digraph.ring(ids), 0.0)
+    permuted = BaseStationMachine("base", RoundParams(mask=MaskMode.GROUP_PERMUTED, cost_bound=1e8, frac_bits=16))
+    with pytest.raises(LocalProtocolError, match="overflow"):
+        permuted.start_round(ids, Digraph.ring(ids), 0.0)
