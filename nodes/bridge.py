@@ -137,8 +137,9 @@ class Bridge:
         body = {"epoch": epoch, "t": state.time_s, "members": zone, "out": {k: list(v) for k, v in graph.items()}}
         self.rt.publish(topics.graph(self.rt.zone), reports.pack(ident, body))
 
-    def pump(self, timeout: float) -> None:
-        """Take reports and advice off the inbox for up to ``timeout`` s."""
+    def pump(self, timeout: float, *, until_first: bool = False) -> None:
+        """Take reports and advice off the inbox for up to ``timeout`` s; with ``until_first``,
+        return as soon as something arrived (and whatever else is already queued is taken)."""
         assert self.rt is not None
         deadline = time.monotonic() + timeout
         while True:
@@ -146,7 +147,12 @@ class Bridge:
             if item is None:
                 return
             self._on_item(item)
+            if until_first:
+                deadline = 0.0
             if time.monotonic() >= deadline:
+                # drain what is already there without waiting
+                while (more := self.rt.next_item(0.0)) is not None:
+                    self._on_item(more)
                 return
 
     def _on_item(self, item: Item) -> None:
@@ -170,14 +176,14 @@ class Bridge:
             rep = self.reports.get(epoch)
             if rep is not None and rep["status"] in ("ok", "empty"):
                 break
-            self.pump(min(0.05, max(deadline - time.monotonic(), 0.0)))
+            self.pump(min(0.05, max(deadline - time.monotonic(), 0.0)), until_first=True)
         else:
             return self.reports.get(epoch)
         if rep["status"] == "ok":
             members, rid = set(rep["members"]), int(rep["r"])
             grace = time.monotonic() + ADVICE_GRACE_S
             while time.monotonic() < grace and any(self.advice.get(m, (-1, 0.0))[0] != rid for m in members):
-                self.pump(0.02)
+                self.pump(0.02, until_first=True)
         return rep
 
     def apply(self, zone: list[str], rec: StepRecord) -> None:
