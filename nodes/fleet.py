@@ -63,6 +63,8 @@ class Fleet:
     model_names: dict[str, str] = field(default_factory=dict)
     started_counts: dict[str, int] = field(default_factory=lambda: {"vehicles": 0, "base": 0, "dummy": 0})
     checked_out: int = 0
+    env: dict[str, str] = field(default_factory=dict)
+    """Extra environment of every child (e.g. ``runtime.EXPRESS_ENV``), over this process's."""
 
     def __post_init__(self) -> None:
         self.provisioner = keyfiles.Provisioner(self.out / "keys")
@@ -77,7 +79,7 @@ class Fleet:
         return args
 
     def _spawn(self, name: str, argv: list[str]) -> Proc:
-        proc = spawn([sys.executable, "-m", "nodes.cli", *argv], name, stderr_path=self.logs / f"{name}.log")
+        proc = spawn([sys.executable, "-m", "nodes.cli", *argv], name, self.env, stderr_path=self.logs / f"{name}.log")
         self.procs[name] = proc
         return proc
 

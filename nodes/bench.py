@@ -1,0 +1,295 @@
+"""`mpccsas bench [--out DIR]`: the benchmarks; writes DIR/bench.json and prints a summary.
+
+Everything it needs it starts itself (an embedded router on a free loopback port, fan-out
+responders, fleets of vehicle processes) and it stops every process it started, also on an
+error or Ctrl-C. The machines are shared and noisy, so figures that are compared are measured
+side by side in the same run and compared as ratios; nothing here asserts a timing.
+
+Order of the networked part, for each N: the bare fan-out floor, then the round latency of a
+fleet of N with the nodes' default express setting (``MPCCSAS_ZENOH_EXPRESS``, on when unset),
+then, for the express comparison, a fleet with the other setting (with ``--express-reps R``,
+R fleets per setting in alternating order: default, other, other, default, ...). The
+in-process sections run after the router is stopped.
+
+bench.json keys:
+
+- ``fanout_vs_round``: per N the ``floor`` (nodes.bench_fanout), the ``round`` (nodes.bench_fleet)
+  and ``ratio_p50`` = round p50 / floor p50 (also ``ratio_p99``); ``target`` and ``holds``: is the
+  round p50 within 2x the floor at every N, and within 3 ms for the paper's case 1 (N=6)?
+- ``express``: per N the round with publishers' express ``on`` and ``off`` (stats over all the
+  rounds of that setting's fleets, and each fleet's figures), ``off_over_on_p50`` and which is
+  ``faster``. The ``on`` (default) arm's first fleet is the round of ``fanout_vs_round``.
+- ``mpc_vs_dpcsas``, ``bytes``, ``crypto_codec``: see nodes.bench_micro. ``mpc_vs_dpcsas`` also
+  gets ``dpcsas_network_estimate_s`` per N where the floor was measured: iterations x floor p50,
+  since every DP-CSAS iteration needs at least one broadcast and gather.
+- ``host``: cpus, versions, load averages at start and end, timestamp. ``config``, ``wall_s``,
+  ``errors`` (measurements that failed; the exit code is then 1) and ``router_endpoint``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import functools
+import importlib.metadata
+import os
+import platform
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TypeVar
+
+from mpccsas.errors import ConfigError, MpccsasError
+
+from . import bench_fleet, bench_micro, bench_report, lifecycle
+from .bench_fanout import BenchError
+from .output import console, write_json
+from .procs import ProcError
+from .runtime import express_from_env
+
+T = TypeVar("T")
+PERIOD_MIN_S = 0.2
+PERIOD_PER_VEHICLE_S = 0.005
+"""Default round period: 5 ms per vehicle (a round of N measured ~2-3 ms per vehicle on 2 busy
+cores), at least 0.2 s, so rounds do not queue behind each other."""
+
+
+@dataclass(frozen=True, slots=True)
+class Settings:
+    """The resolved options (``--quick`` changes the defaults, explicit flags win)."""
+
+    out: Path
+    ns: tuple[int, ...]
+    express_ns: tuple[int, ...]
+    mpc_ns: tuple[int, ...]
+    rounds: int
+    warmup_rounds: int
+    period_s: float | None
+    express_reps: int
+    floor_reps: int
+    floor_warmup: int
+    mpc_rounds: int
+    op_repeats: int
+    quick: bool
+    log_level: str
+
+
+# name: (default, quick default)
+_DEFAULTS: dict[str, tuple[Any, Any]] = {
+    "n": ((6, 50, 120), (6,)),
+    "express_n": ((6, 50), (6,)),
+    "mpc_n": ((6, 120), (6,)),
+    "rounds": (30, 10),
+    "warmup_rounds": (3, 2),
+    "period": (None, None),
+    "express_reps": (1, 1),
+    "floor_reps": (200, 50),
+    "floor_warmup": (20, 10),
+    "mpc_rounds": (20, 5),
+    "op_repeats": (5, 3),
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The bench's options; unset ones take the full or the ``--quick`` default (see resolve)."""
+    d = {k: " ".join(map(str, v[0])) if isinstance(v[0], tuple) else v[0] for k, v in _DEFAULTS.items()}
+    parser.add_argument("--out", type=Path, default=Path("out/bench"), help="output folder (default out/bench)")
+    parser.add_argument("--quick", action="store_true", help="a ~30 s smoke run: N=6 only, few repetitions")
+    parser.add_argument("--n", type=int, nargs="+", help=f"fleet sizes for floor vs round ({d['n']})")
+    parser.add_argument("--express-n", type=int, nargs="+", help=f"fleet sizes for express on/off ({d['express_n']})")
+    parser.add_argument("--mpc-n", type=int, nargs="+", help=f"fleet sizes for MPC vs DP-CSAS ({d['mpc_n']})")
+    parser.add_argument("--rounds", type=int, help=f"measured protocol rounds per fleet ({d['rounds']})")
+    parser.add_argument("--warmup-rounds", type=int, help=f"unmeasured first rounds per fleet ({d['warmup_rounds']})")
+    parser.add_argument(
+        "--period",
+        type=float,
+        help=f"seconds between rounds (default: the larger of {PERIOD_MIN_S} s and {PERIOD_PER_VEHICLE_S * 1e3:g} ms "
+        "per vehicle, so that a round is over before the next starts)",
+    )
+    parser.add_argument(
+        "--express-reps",
+        type=int,
+        help="fleets per express setting and N; orders alternate (on off, off on, ...) (default 1)",
+    )
+    parser.add_argument("--floor-reps", type=int, help=f"measured fan-out rounds per N ({d['floor_reps']})")
+    parser.add_argument("--floor-warmup", type=int, help=f"unmeasured fan-out rounds per N ({d['floor_warmup']})")
+    parser.add_argument("--mpc-rounds", type=int, help=f"timed fake-link rounds per N ({d['mpc_rounds']})")
+    parser.add_argument("--op-repeats", type=int, help=f"timed batches per operation ({d['op_repeats']})")
+    parser.add_argument("--log-level", default="WARNING", help="log level of the bench and its nodes")
+
+
+def resolve(args: argparse.Namespace) -> Settings:
+    """Apply the quick or full defaults to unset options and validate them (ConfigError)."""
+    pick = 1 if args.quick else 0
+    v = {k: getattr(args, k) if getattr(args, k) is not None else d[pick] for k, d in _DEFAULTS.items()}
+    for key in ("n", "express_n", "mpc_n"):
+        if any(x < 2 for x in v[key]):
+            raise ConfigError(f"--{key.replace('_', '-')}: fleet sizes must be >= 2, got {v[key]}")
+    for key in ("rounds", "floor_reps", "mpc_rounds", "op_repeats", "express_reps"):
+        if v[key] < 1:
+            raise ConfigError(f"--{key.replace('_', '-')}: must be >= 1, got {v[key]}")
+    for key in ("warmup_rounds", "floor_warmup"):
+        if v[key] < 0:
+            raise ConfigError(f"--{key.replace('_', '-')}: must be >= 0, got {v[key]}")
+    if v["period"] is not None and not v["period"] > 0:
+        raise ConfigError(f"--period: must be > 0, got {v['period']}")
+    return Settings(
+        out=args.out, ns=tuple(v["n"]), express_ns=tuple(v["express_n"]), mpc_ns=tuple(v["mpc_n"]),
+        rounds=v["rounds"], warmup_rounds=v["warmup_rounds"], period_s=v["period"], express_reps=v["express_reps"],
+        floor_reps=v["floor_reps"], floor_warmup=v["floor_warmup"], mpc_rounds=v["mpc_rounds"],
+        op_repeats=v["op_repeats"], quick=args.quick, log_level=args.log_level,
+    )  # fmt: skip
+
+
+def host_info() -> dict[str, Any]:
+    """CPU count, versions, load average and a UTC timestamp."""
+
+    def version(dist: str) -> str | None:
+        try:
+            return importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            return None
+
+    return {
+        "cpus": os.cpu_count(),
+        "cpus_usable": len(os.sched_getaffinity(0)),
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "zenoh": version("eclipse-zenoh"),
+        "numpy": version("numpy"),
+        "pynacl": version("pynacl"),
+        "msgpack": version("msgpack"),
+        "load_avg_start": list(os.getloadavg()),
+        "timestamp": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+    }
+
+
+class _Run:
+    """One bench run: the settings, the clock, progress lines and the failures so far."""
+
+    def __init__(self, settings: Settings) -> None:
+        self.s = settings
+        self.t0 = time.monotonic()
+        self.errors: list[dict[str, Any]] = []
+        self.work = settings.out / "work"
+        self.fleets = 0
+
+    def step(self, what: str) -> None:
+        console.print(f"[dim]{time.monotonic() - self.t0:6.1f} s[/] {what}")
+
+    def attempt(self, what: str, fn: Callable[[], T]) -> T | None:
+        """``fn()``, or None after recording why it failed (a failed N must not lose the rest)."""
+        try:
+            return fn()
+        except (BenchError, ProcError, MpccsasError, RuntimeError) as exc:
+            console.print(f"[red]{what} failed:[/] {str(exc).splitlines()[0]}")
+            self.errors.append({"what": what, "error": str(exc)})
+            return None
+
+    def rounds(self, endpoint: str, n: int, express: bool) -> dict[str, Any] | None:
+        s = self.s
+        period = s.period_s if s.period_s is not None else max(PERIOD_MIN_S, PERIOD_PER_VEHICLE_S * n)
+        self.step(f"fleet of {n} vehicle processes, express {'on' if express else 'off'}, a round every {period:g} s")
+        self.fleets += 1
+        workdir = self.work / f"fleet-{self.fleets}-n{n}-{'on' if express else 'off'}"
+        measure = functools.partial(
+            bench_fleet.measure_rounds, endpoint, n, express=express, rounds=s.rounds, warmup=s.warmup_rounds,
+            period_s=period, workdir=workdir, log_level=s.log_level,
+        )  # fmt: skip
+        got = self.attempt(f"round n={n} express={express}", measure)
+        if got is not None:
+            self.step(f"  round p50 {got['p50_ms']:.2f} ms, p99 {got['p99_ms']:.2f} ms ({got['rounds']} rounds)")
+        return got
+
+    def networked(self, endpoint: str) -> tuple[dict[str, Any], dict[str, Any]]:
+        """The ``fanout_vs_round`` and ``express`` sections, N by N."""
+        s = self.s
+        default = express_from_env()
+        entries: list[dict[str, Any]] = []
+        arms: dict[int, dict[bool, list[dict[str, Any]]]] = {}
+        for n in dict.fromkeys([*s.ns, *s.express_ns]):
+            runs: dict[bool, list[dict[str, Any]]] = {True: [], False: []}
+            # Express arms in alternating order: default, other; other, default; ...
+            pair = (default, not default)
+            plan = [x for rep in range(s.express_reps) for x in (pair if rep % 2 == 0 else pair[::-1])]
+            if n in s.ns:
+                self.step(f"fan-out floor, {n} responder processes")
+                with console.status(f"fan-out floor N={n}"):
+                    measure = functools.partial(
+                        bench_fleet.measure_floor, endpoint, n, express=default, reps=s.floor_reps,
+                        warmup=s.floor_warmup,
+                    )  # fmt: skip
+                    floor = self.attempt(f"floor n={n}", measure)
+                if floor is not None:
+                    self.step(f"  floor p50 {floor['p50_ms']:.2f} ms, p99 {floor['p99_ms']:.2f} ms")
+                main = self.rounds(endpoint, n, default)
+                entries.append(bench_report.compare(n, floor, main))
+                runs[default] += [main] if main is not None else []
+                plan = plan[1:]  # the round just measured is the express section's first fleet
+            if n in s.express_ns:
+                for express in plan:
+                    got = self.rounds(endpoint, n, express)
+                    runs[express] += [got] if got is not None else []
+                arms[n] = runs
+        fanout = bench_report.fanout_section(entries, default)
+        return fanout, bench_report.express_section(arms, default, s.express_reps)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the benchmarks, write DIR/bench.json, print the summary.
+
+    Returns 0; 1 if a measurement failed (the others are still written) or the router did not
+    start; 130 on SIGINT/SIGTERM (nothing written). Raises ConfigError on bad options.
+    """
+    lifecycle.setup_logging(args.log_level, node="bench")
+    settings = resolve(args)
+    lifecycle.install_signal_handlers()
+    run_ = _Run(settings)
+    doc: dict[str, Any] = {"bench": "mpccsas", "host": host_info(), "config": _config(settings)}
+    try:
+        run_.step(f"starting a router (work folder {run_.work})")
+        with bench_fleet.embedded_router(run_.work) as (endpoint, _router):
+            doc["router_endpoint"] = endpoint
+            doc["fanout_vs_round"], doc["express"] = run_.networked(endpoint)
+        run_.step("router stopped; in-process sections")
+        with console.status("MPC-CSAS vs DP-CSAS") as status:
+            compare = functools.partial(
+                bench_micro.mpc_vs_dpcsas, settings.mpc_ns, mpc_rounds=settings.mpc_rounds, progress=status.update
+            )
+            doc["mpc_vs_dpcsas"] = run_.attempt("mpc_vs_dpcsas", compare)
+        if doc["mpc_vs_dpcsas"] is not None:
+            bench_report.network_estimates(doc["mpc_vs_dpcsas"], doc["fanout_vs_round"])
+        run_.step("bytes on the wire, per-operation costs")
+        doc["bytes"] = bench_micro.wire_bytes()
+        with console.status("per-operation costs"):
+            doc["crypto_codec"] = bench_micro.crypto_codec(announce_ns=settings.ns, repeats=settings.op_repeats)
+    except lifecycle.Terminated:
+        shutil.rmtree(run_.work, ignore_errors=True)
+        console.print("interrupted: every process the bench started has been stopped; no bench.json written")
+        return 130
+    except (BenchError, ProcError) as exc:  # the router did not start: nothing to measure
+        console.print(f"[red]bench failed:[/] {exc}")
+        return 1
+    doc["host"]["load_avg_end"] = list(os.getloadavg())
+    doc["errors"] = run_.errors
+    doc["wall_s"] = time.monotonic() - run_.t0
+    write_json(settings.out / "bench.json", doc)
+    if not run_.errors:
+        shutil.rmtree(run_.work, ignore_errors=True)  # keys and logs of the fleets; kept on failure
+    bench_report.summary(doc)
+    console.print(f"wrote {settings.out / 'bench.json'} in {doc['wall_s']:.0f} s")
+    if run_.errors:
+        console.print(f"[red]{len(run_.errors)} measurements failed[/]; node logs under {run_.work}")
+    return 1 if run_.errors else 0
+
+
+def _config(s: Settings) -> dict[str, Any]:
+    return {
+        "quick": s.quick, "ns": list(s.ns), "express_ns": list(s.express_ns), "mpc_ns": list(s.mpc_ns),
+        "rounds": s.rounds, "warmup_rounds": s.warmup_rounds, "express_reps": s.express_reps,
+        "period_s": s.period_s if s.period_s is not None else f"max({PERIOD_MIN_S}, {PERIOD_PER_VEHICLE_S} x N)",
+        "floor_reps": s.floor_reps, "floor_warmup": s.floor_warmup, "mpc_rounds": s.mpc_rounds,
+        "op_repeats": s.op_repeats, "round_config": "ring, M=100 on [5, 140] km/h, g(x) = 2x + 10, ring arithmetic",
+    }  # fmt: skip

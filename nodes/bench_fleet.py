@@ -1,0 +1,218 @@
+"""The networked measurements of ``mpccsas bench``: a router of its own, the bare zenoh fan-out
+floor and the protocol round latency of a static fleet of real processes.
+
+- :func:`embedded_router` starts ``python -m nodes.cli router`` on a free loopback port (a new
+  port if the one picked was taken meanwhile) and stops it on exit, however the block ends.
+- :func:`measure_floor` runs :func:`nodes.bench_fanout.measure`: one put to N responder
+  processes, N replies back (its responders share our process group and die with us).
+- :func:`measure_rounds` writes a zone TOML for N Table I vehicles on a ring, starts the base
+  station, the dummy and N vehicle processes with :class:`nodes.fleet.Fleet`, observes rounds
+  with :class:`nodes.observer.Observer` and stops every process in a ``finally``.
+
+A round's latency is :meth:`nodes.fleet.Fleet.record`'s: from the base station's announce put
+until the last member received the result (both wall clocks of this host). ``decide_ms`` stops
+at the base station's decision instead.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mpccsas.experiments import PAPER_TYPES
+
+from . import bench_fanout, zconfig
+from .bench_fanout import BenchError
+from .fleet import BASE_ID, Fleet, collect
+from .lifecycle import ExitCode, open_session
+from .observer import Observer, RoundView
+from .procs import Proc, ProcError, free_port, spawn
+from .runtime import EXPRESS_ENV, NodeRuntime
+from .zone_config import load as load_zone
+
+ROUTER_ATTEMPTS = 3
+ROUTER_READY_S = 30.0
+ROUND_TIMEOUT_S = 5.0
+"""The zone's round deadline: generous, a round that needs it is an outlier anyway."""
+SPEED_TOLERANCE_KMH = 1e-6
+
+_log = logging.getLogger("mpccsas.nodes.bench")
+
+
+def stats_ms(samples_ms: Sequence[float]) -> dict[str, float]:
+    """p50, p99, mean, min and max of ``samples_ms`` (ValueError if empty)."""
+    if not samples_ms:
+        raise ValueError("no samples")
+    a = np.asarray(samples_ms, dtype=np.float64)
+    return {
+        "p50_ms": float(np.percentile(a, 50)),
+        "p99_ms": float(np.percentile(a, 99)),
+        "mean_ms": float(a.mean()),
+        "min_ms": float(a.min()),
+        "max_ms": float(a.max()),
+    }
+
+
+@contextlib.contextmanager
+def embedded_router(log_dir: Path) -> Iterator[tuple[str, Proc]]:
+    """Start a router on a free port of 127.0.0.1; yield ``(endpoint, proc)``; stop it.
+
+    Raises:
+        BenchError: if no attempt becomes ready (each attempt's port may be taken by then).
+    """
+    for attempt in range(ROUTER_ATTEMPTS):
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        argv = [sys.executable, "-m", "nodes.cli", "router", "--listen", endpoint, "--log-level", "WARNING"]
+        proc = spawn(argv, f"router-{attempt}", stderr_path=log_dir / "router.log")
+        try:
+            proc.wait_ready(ROUTER_READY_S)
+        except ProcError as exc:
+            if proc.stop() == ExitCode.CANNOT_CONNECT:  # the port was taken meanwhile: try another
+                continue
+            raise BenchError(f"the router did not start: {exc}") from exc
+        except BaseException:
+            proc.stop()
+            raise
+        try:
+            yield endpoint, proc
+        finally:
+            proc.stop()
+        return
+    raise BenchError(f"no free port for the router after {ROUTER_ATTEMPTS} attempts")
+
+
+def measure_floor(endpoint: str, n: int, *, express: bool, reps: int, warmup: int) -> dict[str, Any]:
+    """The bare fan-out/fan-in floor at N over a session of our own (``bench_fanout`` keys).
+
+    Raises:
+        BenchError: responders did not come up or no round completed.
+    """
+    config = zconfig.build_config(zconfig.client_options([endpoint]))
+    with open_session(config) as session:
+        result = bench_fanout.measure(session, endpoint, n, reps=reps, warmup=warmup, express=express)
+    return {**result.to_json(), "express": express}
+
+
+def zone_toml(zone_id: str, n: int, period_s: float) -> str:
+    """A zone of N Table I vehicles cycling R004..R019, ring, M=100 on [5, 140], g(x) = 2x + 10."""
+    per_type = [n // len(PAPER_TYPES) + (1 if i < n % len(PAPER_TYPES) else 0) for i in range(len(PAPER_TYPES))]
+    lines = [
+        f"# written by mpccsas bench: {n} vehicles",
+        "[zone]",
+        f'id = "{zone_id}"',
+        f"period_s = {period_s!r}",
+        f"timeout_s = {ROUND_TIMEOUT_S!r}",
+        "",
+        "[round]",
+        "m = 100",
+        "lo_kmh = 5.0",
+        "hi_kmh = 140.0",
+        'arithmetic = "ring"',
+        'mask = "affine"',
+        "mapping = [2.0, 10.0]",
+        "frac_bits = 16",
+        "",
+        "[graph]",
+        'topology = "ring"',
+    ]
+    for model, count in zip(PAPER_TYPES, per_type, strict=True):
+        if count:
+            lines += ["", "[[fleet]]", f'model = "{model}"', f"count = {count}"]
+    return "\n".join(lines) + "\n"
+
+
+def measure_rounds(
+    endpoint: str,
+    n: int,
+    *,
+    express: bool,
+    rounds: int,
+    warmup: int,
+    period_s: float,
+    workdir: Path,
+    log_level: str = "WARNING",
+) -> dict[str, Any]:
+    """Round latency of a static fleet of N vehicle processes with the publishers' express flag.
+
+    The first ``warmup`` ok rounds (certificate fetches, first-contact key agreement) are left
+    out. Keys: ``n``, ``express``, ``rounds``, ``aborted_rounds``, ``wrong_rounds`` (advice not
+    equal to the grid oracle: must be 0), ``overlapped_rounds`` (see :func:`_overlapped`), the
+    round-latency stats (``p50_ms`` ...) and ``samples_ms``, ``decide`` (stats to the base
+    station's decision), ``startup_s`` (processes ready), ``wire_bytes_per_share`` (as the
+    observer saw them), ``advised_speed_kmh``, ``period_s`` and ``wall_s``.
+
+    Raises:
+        BenchError: if a node does not start or the rounds do not complete in time.
+    """
+    workdir.mkdir(parents=True, exist_ok=True)
+    config_path = workdir / "zone.toml"
+    zone_id = f"bench-n{n}-{'express' if express else 'batched'}"
+    config_path.write_text(zone_toml(zone_id, n, period_s))
+    zone = load_zone(config_path)
+    env = {EXPRESS_ENV: "1" if express else "0"}
+    fleet = Fleet(zone, config_path, [endpoint], workdir, period_s, log_level, env=env)
+    timeout = 120.0 + (rounds + warmup) * (period_s + ROUND_TIMEOUT_S)
+    t0 = time.monotonic()
+    try:
+        with open_session(zconfig.build_config(zconfig.client_options([endpoint]))) as session:
+            rt = NodeRuntime(session, zone.zone, fleet.observer_keys(), _log, express=express)
+            observer = Observer(rt, BASE_ID)
+            fleet.start_services(min_members=n)
+            fleet.start_vehicles(zone.vehicle_ids())
+            startup_s = time.monotonic() - t0
+            records = collect(fleet, observer, rounds + warmup, timeout)
+            fleet.stop()  # before the session closes, as `mpccsas fleet` does
+    except (ProcError, TimeoutError) as exc:
+        raise BenchError(f"fleet of {n}: {exc}") from exc
+    finally:
+        fleet.stop()
+    ok = [r for r in records if r["status"] == "ok"][warmup:]
+    views = observer.rounds
+    decide = []
+    for r in ok:
+        report = views[r["round"]].report
+        assert report is not None  # collect only returns reported rounds
+        decide.append((report["t_end"] - report["t_announce"]) * 1e3)
+    share_msgs = sum(r["messages"]["shares"] for r in ok)
+    return {
+        "n": n,
+        "express": express,
+        "rounds": len(ok),
+        "aborted_rounds": sum(1 for r in records if r["status"] != "ok"),
+        "wrong_rounds": sum(1 for r in ok if not _agrees(r)),
+        "overlapped_rounds": _overlapped(views, [r["round"] for r in ok]),
+        **stats_ms([r["latency_ms"] for r in ok]),
+        "decide": stats_ms(decide),
+        "samples_ms": [round(r["latency_ms"], 3) for r in ok],
+        "startup_s": startup_s,
+        "wire_bytes_per_share": sum(r["bytes"]["shares"] for r in ok) / share_msgs if share_msgs else None,
+        "advised_speed_kmh": ok[-1]["advised_speed_kmh"],
+        "period_s": period_s,
+        "wall_s": time.monotonic() - t0,
+    }
+
+
+def _agrees(record: dict[str, Any]) -> bool:
+    advised, oracle = record["advised_speed_kmh"], record["oracle_speed_kmh"]
+    return advised is not None and oracle is not None and abs(advised - oracle) <= SPEED_TOLERANCE_KMH
+
+
+def _overlapped(views: dict[int, RoundView], round_ids: Sequence[int]) -> int:
+    """How many of these rounds had a member still waiting for its result when the base
+    announced the next round (the period was shorter than the round: the figures then include
+    queueing behind the next round)."""
+    count = 0
+    for rid in round_ids:
+        this, following = views.get(rid), views.get(rid + 1)
+        if this is None or following is None or following.report is None or not this.advice:
+            continue
+        if max(a["t"] for a in this.advice.values()) > following.report["t_announce"]:
+            count += 1
+    return count

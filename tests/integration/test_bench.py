@@ -1,0 +1,84 @@
+"""`mpccsas bench --quick` end to end: it writes bench.json with every section and leaves no process.
+
+The bench starts its own router, fan-out responders and fleets of vehicle processes; this test
+only runs it as a child and reads what it wrote. Figures are checked for presence and sign, never
+against timing thresholds (those are reported in bench.json, not asserted).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.integration.procs import ProcSet, python_argv
+
+pytestmark = pytest.mark.integration
+
+BENCH_EXIT_S = 240.0
+SECTIONS = ("fanout_vs_round", "express", "mpc_vs_dpcsas", "bytes", "crypto_codec", "host")
+
+
+def live_pids_mentioning(text: str) -> list[int]:
+    """Pids of running (not zombie) processes with ``text`` in their command line."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes()
+            stat = (entry / "stat").read_text()
+        except OSError:  # exited while we looked
+            continue
+        if stat[stat.rindex(")") + 2] != "Z" and text.encode() in cmdline:
+            found.append(int(entry.name))
+    return found
+
+
+def positive(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and value > 0
+
+
+@pytest.mark.timeout(BENCH_EXIT_S + 60)
+def test_quick_bench_writes_every_section_and_leaves_no_process(procs: ProcSet, tmp_path: Path) -> None:
+    out = tmp_path / "bench"
+    bench = procs.spawn(python_argv("nodes.cli", "bench", "--quick", "--out", str(out)), "bench")
+    code = bench.wait(BENCH_EXIT_S)
+    assert code == 0, f"bench exited {code}\n{bench.stderr_tail()}"
+    doc = json.loads((out / "bench.json").read_text())
+    assert set(SECTIONS) <= set(doc), sorted(doc)
+    assert doc["errors"] == []
+
+    (entry,) = doc["fanout_vs_round"]["results"]
+    assert entry["n"] == 6
+    for key in ("p50_ms", "p99_ms"):
+        assert positive(entry["floor"][key]) and positive(entry["round"][key])
+    assert positive(entry["ratio_p50"])
+    assert entry["round"]["wrong_rounds"] == 0 and positive(entry["round"]["rounds"])
+    assert isinstance(doc["fanout_vs_round"]["holds"]["case1_round_p50_within_3ms"], bool)
+
+    (express,) = doc["express"]["results"]
+    assert positive(express["on"]["p50_ms"]) and positive(express["off"]["p50_ms"])
+    assert express["on"]["express"] is True and express["off"]["express"] is False
+    assert express["faster"] in ("on", "off")
+
+    (case,) = doc["mpc_vs_dpcsas"]["cases"]
+    assert positive(case["mpc"]["wall_s"]) and case["mpc"]["protocol_rounds"] == 1
+    assert [r["mu_fraction"] for r in case["dpcsas"]] == [0.9, 0.5, 0.25]
+    assert all(positive(r["iterations"]) and positive(r["wall_s"]) for r in case["dpcsas"])
+    assert all(positive(x) for x in case["time_ratio_dpcsas_over_mpc"].values())
+
+    shares = {s["M"]: s for s in doc["bytes"]["share"]}
+    assert shares[19]["payload_bytes"] == 152  # the paper's figure: 19 uint64 values
+    assert all(positive(s["overhead_bytes"]) and s["frame_bytes"] > s["payload_bytes"] for s in shares.values())
+    assert all(positive(op["us"]) for op in doc["crypto_codec"]["ops"].values())
+    assert positive(doc["host"]["cpus"])
+
+    # Every child had the router's endpoint (router, responders, nodes) or the output folder
+    # (the nodes' --key files) in its command line; none may outlive the bench.
+    assert live_pids_mentioning(doc["router_endpoint"].removeprefix("tcp/")) == []
+    assert live_pids_mentioning(str(out)) == []
+    assert bench.group_members() == []
