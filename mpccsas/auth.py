@@ -4,8 +4,10 @@ Every node holds one Ed25519 signing key. Its 32-byte verify key is its public i
 X25519 key used for sealing is derived from it (libsodium's ed25519 -> curve25519 conversion), so
 a node publishes a single key. Shares are sealed with ``crypto_box`` (X25519 + XSalsa20-Poly1305):
 authenticated encryption from sender to recipient, so the router and any subscriber learn
-nothing and only the named sender could have produced a share. Announces, aggregates, results
-and aborts are signed over their body bytes.
+nothing and only the named sender could have produced a share. Aggregates, which go to one
+party, are sealed to the base station the same way (a verify per aggregate would cost the base
+station ~0.1 ms each, N of them per round); announces, results and aborts, broadcasts, are signed
+over their body bytes.
 
 A share's plaintext is prefixed with the round id, so a share replayed into another round fails
 to open. Nonces come from libsodium's CSPRNG; this is the one place the core does not take its
@@ -23,7 +25,7 @@ import nacl.signing
 
 from . import codec
 from .errors import AuthError, CodecError
-from .messages import Kind, Message, Share, kind_of
+from .messages import Aggregate, Kind, Message, Share, kind_of
 
 SIGNATURE_BYTES = 64
 KEY_BYTES = 32
@@ -132,10 +134,16 @@ class Keyring:
         return plain[8:]
 
     def pack(self, message: Message) -> bytes:
-        """Encode ``message`` in an envelope from us, signed unless it is a (sealed) share."""
+        """Encode ``message`` in an envelope from us. Broadcasts are signed; a share carries its
+        sealed vector; an aggregate's whole body is sealed to the base station, which
+        authenticates it at a fraction of a signature's cost (it verifies N per round)."""
         body = codec.encode_body(message)
-        signature = b"" if isinstance(message, Share) else self.identity.sign(body)
-        return codec.encode_envelope(kind_of(message), self.identity.node_id, body, signature)
+        if isinstance(message, Share):
+            return codec.encode_envelope(Kind.SHARE, self.identity.node_id, body, b"")
+        if isinstance(message, Aggregate):
+            sealed = bytes(self._box(message.recipient).encrypt(body))
+            return codec.encode_envelope(Kind.AGGREGATE, self.identity.node_id, sealed, b"")
+        return codec.encode_envelope(kind_of(message), self.identity.node_id, body, self.identity.sign(body))
 
     def unpack(self, data: bytes) -> tuple[str, Message]:
         """Decode and authenticate a frame: (authenticated sender, message).
@@ -147,9 +155,15 @@ class Keyring:
         """
         env = codec.decode_envelope(data)
         keys = self.directory.get(env.sender)
-        if env.kind is Kind.SHARE:
+        body = env.body
+        if env.kind in (Kind.SHARE, Kind.AGGREGATE):
             if env.signature:
-                raise CodecError("share: unexpected signature")
+                raise CodecError(f"{env.kind.value}: unexpected signature")
+            if env.kind is Kind.AGGREGATE:
+                try:
+                    body = self._box(env.sender).decrypt(env.body)
+                except (nacl.exceptions.CryptoError, ValueError, TypeError) as exc:
+                    raise AuthError(f"aggregate from {env.sender!r} does not open: {exc}") from exc
         else:
             if len(env.signature) != SIGNATURE_BYTES:
                 raise AuthError(f"{env.kind.value} from {env.sender!r}: missing or short signature")
@@ -157,10 +171,12 @@ class Keyring:
                 keys.verify.verify(env.body, env.signature)
             except nacl.exceptions.BadSignatureError as exc:
                 raise AuthError(f"{env.kind.value} from {env.sender!r}: bad signature") from exc
-        message = codec.decode_body(env.kind, env.body)
+        message = codec.decode_body(env.kind, body)
         claimed = getattr(message, "sender", None)
         if claimed is not None and claimed != env.sender:
             raise AuthError(f"{env.kind.value}: envelope sender {env.sender!r} != body sender {claimed!r}")
+        if isinstance(message, Aggregate) and message.recipient != self.identity.node_id:
+            raise AuthError(f"aggregate from {env.sender!r} is for {message.recipient!r}")
         return env.sender, message
 
     def sender_of(self, data: bytes) -> str:

@@ -6,8 +6,9 @@ Layout. Every message travels as an **envelope**, a msgpack map with exactly the
      "k": str  message kind ("announce" | "share" | "aggregate" | "result" | "abort"),
      "f": str  the sender's node id (whose key signed or sealed it),
      "b": bin  the body: a msgpack map, below,
-     "s": bin  Ed25519 signature over "b" (64 bytes), or empty for shares, which are
-               authenticated by their sealing instead}
+     "s": bin  Ed25519 signature over "b" (64 bytes), or empty for messages that have one
+               recipient and are authenticated by sealing instead: a share's vector is sealed
+               inside its body; an aggregate's whole body is sealed to the base station}
 
 Bodies (all keys required, no others allowed)::
 
@@ -15,7 +16,7 @@ Bodies (all keys required, no others allowed)::
                lo:float hi:float m:int ar:str fb:int mask:str a:float b:float to:float ep:int
                cb:float
     share    : r:int from:str to:str sealed:bin
-    aggregate: r:int from:str vec:VEC
+    aggregate: r:int from:str to:str vec:VEC
     result   : r:int idx:int mem:[str]
     abort    : r:int why:str
     VEC      : {dt:str ("<u8" | "<f8"), n:int, d:bin (n * 8 bytes, little-endian)}
@@ -57,7 +58,7 @@ BODY_KEYS: dict[Kind, frozenset[str]] = {
         {"r", "z", "base", "mem", "g", "dummy", "lo", "hi", "m", "ar", "fb", "mask", "a", "b", "to", "ep", "cb"}
     ),
     Kind.SHARE: frozenset({"r", "from", "to", "sealed"}),
-    Kind.AGGREGATE: frozenset({"r", "from", "vec"}),
+    Kind.AGGREGATE: frozenset({"r", "from", "to", "vec"}),
     Kind.RESULT: frozenset({"r", "idx", "mem"}),
     Kind.ABORT: frozenset({"r", "why"}),
 }
@@ -167,7 +168,8 @@ def encode_body(message: Message) -> bytes:
     elif isinstance(message, Share):
         obj = {"r": message.round_id, "from": message.sender, "to": message.recipient, "sealed": message.sealed}
     elif isinstance(message, Aggregate):
-        obj = {"r": message.round_id, "from": message.sender, "vec": _vector_obj(message.vector)}
+        obj = {"r": message.round_id, "from": message.sender, "to": message.recipient,
+               "vec": _vector_obj(message.vector)}  # fmt: skip
     elif isinstance(message, Result):
         obj = {"r": message.round_id, "idx": message.wire_index, "mem": list(message.members)}
     elif isinstance(message, Abort):
@@ -215,7 +217,7 @@ def decode_body(kind: Kind, body: bytes) -> Message:
     if kind is Kind.AGGREGATE:
         return _build(  # type: ignore[no-any-return]
             Aggregate, what, round_id=r, sender=_typed(m, "from", str, what),
-            vector=_vector_from(m["vec"], f"{what}.vec"),
+            vector=_vector_from(m["vec"], f"{what}.vec"), recipient=_typed(m, "to", str, what),
         )  # fmt: skip
     if kind is Kind.RESULT:
         return _build(  # type: ignore[no-any-return]

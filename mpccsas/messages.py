@@ -208,10 +208,13 @@ class Aggregate:
     round_id: int
     sender: str
     vector: Vector
+    recipient: str
+    """The base station: the whole body is sealed to it (auth.Keyring.pack)."""
 
     def __post_init__(self) -> None:
         _check_round(self.round_id)
         _check_id("sender", self.sender)
+        _check_id("recipient", self.recipient)
 
 
 @dataclass(frozen=True, slots=True)

@@ -253,6 +253,13 @@ class _Participant:
     def _buffer_share(self, s: Share) -> list[Output]:
         if s.round_id > self._last_round_id + MAX_ROUNDS_AHEAD:
             raise self._error("share for a round too far ahead", s)
+        if s.recipient != self.node_id:
+            raise self._error("share addressed to another node", s)
+        # Open it now: a forged share must not take the (round, sender) slot of the real one.
+        try:
+            self._sealer.unseal(s.sender, s.round_id, s.sealed)
+        except AuthError as exc:
+            raise self._error(f"early share rejected: {exc}", s) from exc
         key = (s.round_id, s.sender)
         if key in self._buffer:
             if self._buffer[key] == s:
@@ -279,7 +286,7 @@ class _Participant:
         else:
             total = sharing.recombine_real(parts) if parts else np.zeros(a.grid_m)
         r.phase = Phase.AWAITING_RESULT
-        return [Aggregate(a.round_id, self.node_id, Vector.of(total))]
+        return [Aggregate(a.round_id, self.node_id, Vector.of(total), a.base)]
 
     def _start(self, r: _Round) -> list[Output]:
         return []

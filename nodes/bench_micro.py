@@ -180,14 +180,14 @@ def _announce(n: int, m: int = 100) -> tuple[Announce, dict[str, Keyring], list[
 
 def _share_parts(m: int, rng: np.random.Generator) -> dict[str, int]:
     sender, recipient = "R004-1", "R005-1"
-    keyrings = _keyrings([sender, recipient])
+    keyrings = _keyrings([sender, recipient, BASE_ID])
     vector = Vector.of(rng.integers(0, 2**64, size=m, dtype=np.uint64))
     vec_map = codec.encode_vector(vector)
     sealed = keyrings[sender].seal(recipient, 1, vec_map)
     share = Share(1, sender, recipient, sealed)
     body = codec.encode_body(share)
     frame = keyrings[sender].pack(share)
-    aggregate = keyrings[sender].pack(Aggregate(1, sender, vector))
+    aggregate = keyrings[sender].pack(Aggregate(1, sender, vector, BASE_ID))
     payload = len(vector.data)
     return {
         "M": m,
@@ -299,13 +299,13 @@ def crypto_codec(m: int = 100, announce_ns: Sequence[int] = (6, 120), repeats: i
     """
     rng = np.random.default_rng(SEED)
     sender, recipient = "R004-1", "R005-1"
-    keyrings = _keyrings([sender, recipient])
+    keyrings = _keyrings([sender, recipient, BASE_ID])
     me, peer = keyrings[sender], keyrings[recipient]
     vector = Vector.of(rng.integers(0, 2**64, size=m, dtype=np.uint64))
     vec_map = codec.encode_vector(vector)
     sealed = me.seal(recipient, 1, vec_map)
     share = Share(1, sender, recipient, sealed)
-    aggregate = Aggregate(1, sender, vector)
+    aggregate = Aggregate(1, sender, vector, BASE_ID)
     body = codec.encode_body(aggregate)
     signature = me.identity.sign(body)
     verify_key = peer.directory.get(sender).verify

@@ -52,6 +52,7 @@ class Observer:
         self.rt = rt
         self.base_id = base_id
         self.sniff = sniff
+        self.last_announced = -1
         self.rounds: dict[int, RoundView] = {}
         self.advice_by_vehicle: dict[str, dict[str, Any]] = {}
         self.rejected: defaultdict[str, int] = defaultdict(int)
@@ -84,14 +85,21 @@ class Observer:
         """Account for one item seen under the zone (other topics are ignored)."""
         parts = item.key.split("/")
         what = parts[2] if len(parts) > 2 else ""
+        if what == "base" and len(parts) > 3:
+            what = parts[3]  # announce | result
         if what in ("share", "aggregate", "announce", "result"):
             try:
-                env, message = codec.decode_message(item.payload)
+                env = codec.decode_envelope(item.payload)
+                # An aggregate's body is sealed to the base station: count it in the latest round.
+                round_id = self.last_announced if env.kind is Kind.AGGREGATE else (
+                    codec.decode_body(env.kind, env.body).round_id)  # fmt: skip
             except MpccsasError:
                 self.rejected["malformed"] += 1
                 return
+            if env.kind is Kind.ANNOUNCE:
+                self.last_announced = max(self.last_announced, round_id)
             cls = BYTE_CLASS[env.kind]
-            v = self.view(message.round_id)
+            v = self.view(round_id)
             v.bytes[cls] += len(item.payload)
             v.messages[cls] += 1
         elif what in ("report", "advice"):

@@ -27,6 +27,7 @@ from .keys import NodeKeys
 
 MSGPACK = zenoh.Encoding("application/msgpack")
 CERT_FETCH_TIMEOUT_S = 2.0
+CERT_RETRY_S = 5.0
 EXPRESS_ENV = "MPCCSAS_ZENOH_EXPRESS"
 """Environment variable that sets the ``express`` flag of every publisher a node declares:
 ``1``/``true``/``yes``/``on`` (the default when unset: send each message at once, no batching)
@@ -80,6 +81,7 @@ class NodeRuntime:
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._held: list[Any] = []  # subscribers, queryables, tokens: dropped ones are undeclared
         self.rejected = 0
+        self._cert_misses: dict[str, float] = {}  # id -> when a fetch last failed
 
     # ---------------------------------------------------------------- wiring
     def subscribe(self, key: str, tag: str) -> None:
@@ -146,11 +148,23 @@ class NodeRuntime:
         try:
             sender = self.keyring.sender_of(item.payload)
             if sender not in self.directory:
-                self.ensure_keys([sender])
+                self._fetch_unknown(sender)
             return self.keyring.unpack(item.payload)
         except MpccsasError as exc:
             self.reject(f"{item.key}: {exc}")
             return None
+
+    def _fetch_unknown(self, sender: str) -> None:
+        """Fetch a frame sender's certificate, but not again for CERT_RETRY_S after a miss:
+        frames claiming ids nobody certified must not stall the loop on one fetch each."""
+        now = time.monotonic()
+        missed = self._cert_misses.get(sender)
+        if missed is not None and now - missed < CERT_RETRY_S:
+            return
+        if self.ensure_keys([sender]):
+            if len(self._cert_misses) > 4096:
+                self._cert_misses.clear()
+            self._cert_misses[sender] = now
 
     def reject(self, reason: str) -> None:
         self.rejected += 1

@@ -1,15 +1,18 @@
 """Key expressions: every topic the nodes use, in one place.
 
-mpccsas/<zone>/announce            base -> all       Announce (signed)
-mpccsas/<zone>/result              base -> all       Result | Abort (signed)
-mpccsas/<zone>/share/<recipient>   vehicle -> one    Share (sealed to the recipient)
-mpccsas/<zone>/aggregate           vehicle -> base   Aggregate (signed)
-mpccsas/<zone>/member/<id>         liveliness token of a vehicle that opted in
-mpccsas/<zone>/cert/<id>           queryable: the node's CA-signed certificate
-mpccsas/<zone>/advice/<id>         vehicle -> its car (bridge/launcher): the adopted speed
-mpccsas/<zone>/report              base -> observers: one record per finished round
-mpccsas/<zone>/graph               bridge -> base: V2V graph snapshot with an epoch
-mpccsas/<zone>/step                bridge -> base: lockstep round request
+    mpccsas/<zone>/base/announce       base -> all       Announce (signed)
+    mpccsas/<zone>/base/result         base -> all       Result | Abort (signed)
+    mpccsas/<zone>/share/<recipient>   vehicle -> one    Share (vector sealed to the recipient)
+    mpccsas/<zone>/aggregate           vehicle -> base   Aggregate (sealed to the base station)
+    mpccsas/<zone>/member/<id>         liveliness token of a vehicle that opted in
+    mpccsas/<zone>/cert/<id>           queryable: the node's CA-signed certificate
+    mpccsas/<zone>/advice/<id>         vehicle -> its car (bridge/launcher): the adopted speed
+    mpccsas/<zone>/report              base -> observers: one record per finished round
+    mpccsas/<zone>/graph               bridge -> base: V2V graph snapshot of the zone, with an epoch
+    mpccsas/<zone>/positions           bridge -> launcher: positions and participating cars
+
+Everything the base station broadcasts sits under ``base/``, so a vehicle takes it through one
+subscription (zenoh keeps a publisher's order only within one subscriber).
 """
 
 from __future__ import annotations
@@ -22,11 +25,17 @@ def zone_root(zone: str) -> str:
 
 
 def announce(zone: str) -> str:
-    return f"{PREFIX}/{zone}/announce"
+    return f"{PREFIX}/{zone}/base/announce"
 
 
 def result(zone: str) -> str:
-    return f"{PREFIX}/{zone}/result"
+    return f"{PREFIX}/{zone}/base/result"
+
+
+def base_broadcasts(zone: str) -> str:
+    """Announces and results under one key expression: a result overtaken by the next
+    announce (two subscribers) would look stale to the vehicle."""
+    return f"{PREFIX}/{zone}/base/*"
 
 
 def share(zone: str, recipient: str) -> str:

@@ -114,8 +114,7 @@ def serve(args: argparse.Namespace, role: str, make_machine: MachineFactory) -> 
         with lifecycle.open_session(config) as session:
             rt = NodeRuntime(session, args.zone, keys, log)
             node = ParticipantNode(rt, make_machine(rt, args), args.base_id)
-            rt.subscribe(topics.announce(args.zone), "announce")
-            rt.subscribe(topics.result(args.zone), "result")
+            rt.subscribe(topics.base_broadcasts(args.zone), "base")
             rt.subscribe(topics.share(args.zone, node.me), "share")
             rt.serve_certificate()
             if role == "vehicle":

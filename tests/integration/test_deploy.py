@@ -601,7 +601,7 @@ def forge_and_publish(procs: ProcSet, router: Router, certs: Path) -> tuple[Proc
     report is in, anything put before it that the router let through is in too."""
     zone = "zone-0"
     sub = procs.spawn(
-        zprobe("sub", f"{topics.zone_root(zone)}/*", "--token", topics.member(zone, "R005-1"),
+        zprobe("sub", f"{topics.zone_root(zone)}/**", "--token", topics.member(zone, "R005-1"),
                *tls_client(router, certs, "R005-1")),
         "sub",
     )  # fmt: skip

@@ -42,8 +42,8 @@ def announce(**over: object) -> Announce:
 SAMPLES: list[Message] = [
     announce(),
     Share(3, "a", "b", b"\x01" * 40),
-    Aggregate(3, "a", Vector.of(np.arange(10, dtype=np.uint64))),
-    Aggregate(3, "a", Vector.of(np.linspace(0, 1, 10))),
+    Aggregate(3, "a", Vector.of(np.arange(10, dtype=np.uint64)), "base"),
+    Aggregate(3, "a", Vector.of(np.linspace(0, 1, 10)), "base"),
     Result(3, 4, ("a", "b")),
     Abort(3, "member left"),
 ]
@@ -134,22 +134,39 @@ def _keyrings() -> dict[str, Keyring]:
 
 def test_signatures_and_sealing() -> None:
     k = _keyrings()
-    agg = SAMPLES[2]
-    sender, back = k["base"].unpack(k["a"].pack(agg))
-    assert sender == "a" and back == agg
-    # a flipped byte in the body breaks the signature
-    env = codec.decode_envelope(k["a"].pack(agg))
+    # broadcasts are signed: a flipped byte breaks the signature, b cannot speak for the base
+    res = SAMPLES[4]
+    sender, back = k["a"].unpack(k["base"].pack(res))
+    assert sender == "base" and back == res
+    env = codec.decode_envelope(k["base"].pack(res))
     forged = codec.encode_envelope(env.kind, env.sender, env.body[:-1] + bytes([env.body[-1] ^ 1]), env.signature)
     with pytest.raises(AuthError, match="bad signature"):
-        k["base"].unpack(forged)
-    # b cannot speak for a
-    impostor = codec.encode_envelope(Kind.AGGREGATE, "b", env.body, k["b"].identity.sign(env.body))
+        k["a"].unpack(forged)
+    impostor = codec.encode_envelope(Kind.RESULT, "base", env.body, k["b"].identity.sign(env.body))
+    with pytest.raises(AuthError, match="bad signature"):
+        k["a"].unpack(impostor)
+    # an aggregate is sealed to the base station: opaque on the wire, only the base opens it
+    agg = SAMPLES[2]
+    frame = k["a"].pack(agg)
+    assert agg.vector.data not in frame
+    assert k["base"].unpack(frame) == ("a", agg)
+    with pytest.raises(AuthError, match="does not open"):
+        k["b"].unpack(frame)  # not the recipient
+    env = codec.decode_envelope(frame)
+    with pytest.raises(AuthError, match="does not open"):
+        k["base"].unpack(codec.encode_envelope(Kind.AGGREGATE, "b", env.body, b""))  # b cannot pose as a
+    with pytest.raises(CodecError, match="unexpected signature"):
+        k["base"].unpack(codec.encode_envelope(Kind.AGGREGATE, "a", env.body, b"x" * 64))
+    # b seals an aggregate that claims to come from a
+    claims_a = dataclasses.replace(agg, sender="a")
+    body = codec.encode_body(claims_a)
+    sealed_by_b = bytes(k["b"]._box("base").encrypt(body))
     with pytest.raises(AuthError, match="body sender"):
-        k["base"].unpack(impostor)
-    # unknown signer
+        k["base"].unpack(codec.encode_envelope(Kind.AGGREGATE, "b", sealed_by_b, b""))
+    # unknown sender
     stranger = Keyring(Identity.generate("zed"), KeyDirectory())
     with pytest.raises(AuthError, match="unknown"):
-        k["base"].unpack(stranger.pack(dataclasses.replace(agg, sender="zed")))
+        k["base"].unpack(stranger.pack(dataclasses.replace(SAMPLES[5])))
 
 
 def test_sealed_share_opens_only_for_recipient_and_round() -> None:

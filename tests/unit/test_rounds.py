@@ -194,7 +194,7 @@ def _drive(machine, phase, a: Announce, krs, *, dummy: bool = False):  # type: i
     return {
         "announce": fresh_announce,
         "share": share(),
-        "aggregate": Aggregate(a.round_id, sender, vec),
+        "aggregate": Aggregate(a.round_id, sender, vec, "base"),
         "result": Result(a.round_id, 2, a.members),
         "abort": Abort(a.round_id, "y"),
     }
@@ -234,8 +234,8 @@ def test_base_phase_message_matrix(phase: Phase, kind: str) -> None:
     if phase is not Phase.IDLE:
         a = _announce_for(base, ids)
     if phase is Phase.DONE:
-        base.handle(Aggregate(a.round_id, "a", vec), 0.0, "a")  # type: ignore[union-attr]
-        base.handle(Aggregate(a.round_id, "b", vec), 0.0, "b")  # type: ignore[union-attr]
+        base.handle(Aggregate(a.round_id, "a", vec, "base"), 0.0, "a")  # type: ignore[union-attr]
+        base.handle(Aggregate(a.round_id, "b", vec, "base"), 0.0, "b")  # type: ignore[union-attr]
     if phase is Phase.ABORTED:
         base.member_left("a", 0.0)
     assert base.phase is phase
@@ -243,7 +243,7 @@ def test_base_phase_message_matrix(phase: Phase, kind: str) -> None:
     fresh = {
         "announce": a or _announce_for(BaseStationMachine("base", RoundParams()), ids),
         "share": Share(rid, "a", "base", b"x"),
-        "aggregate": Aggregate(rid, "a", Vector.of(np.ones(8, np.uint64))),
+        "aggregate": Aggregate(rid, "a", Vector.of(np.ones(8, np.uint64)), "base"),
         "result": Result(rid, 0, tuple(ids)),
         "abort": Abort(rid, "x"),
     }
@@ -315,3 +315,15 @@ def test_permuted_tiebreak_is_counted_in_the_capacity_check() -> None:
     permuted = BaseStationMachine("base", RoundParams(mask=MaskMode.GROUP_PERMUTED, cost_bound=1e8, frac_bits=16))
     with pytest.raises(LocalProtocolError, match="overflow"):
         permuted.start_round(ids, Digraph.ring(ids), 0.0)
+
+
+def test_a_forged_early_share_cannot_take_the_real_ones_place() -> None:
+    fleet = [("a", TABLE_I["R004"]), ("b", TABLE_I["R005"])]
+    link, base, parts = build(fleet, RoundParams(), dummy=False)
+    a = _announce_for(base, ["a", "b"])
+    real = next(m for m in parts["a"].handle(a, 0.0, "base") if isinstance(m, Share))
+    forged = Share(a.round_id, "a", "b", link.keyrings["dummy"].seal("b", a.round_id, b"\x00" * 40))
+    with pytest.raises(RemoteProtocolError, match="early share rejected"):
+        parts["b"].handle(forged, 0.0, "a")  # before b saw the announce
+    assert parts["b"].handle(real, 0.0, "a") == []  # the real one is still buffered
+    assert any(isinstance(m, Aggregate) for m in parts["b"].handle(a, 0.0, "base"))

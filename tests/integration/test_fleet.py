@@ -1,0 +1,373 @@
+"""A static fleet as real processes: base station, dummy and one process per vehicle, a real router.
+
+Two ways in: the ``mpccsas fleet`` command line (``python -m nodes.cli fleet``, the console
+script's ``main``), and a driver child (``tests/integration/fleet_harness.py``) that runs
+:class:`nodes.fleet.Fleet` and :class:`nodes.observer.Observer` with a scenario: kill a vehicle,
+add one, or let a hostile client loose on the nodes' keys. The test process never opens a zenoh
+session; it reads what the children print and write (fleet.json, node logs, ``EVENT`` lines)
+and scans /proc to check that nothing is left behind.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from mpccsas.experiments import small_case
+from mpccsas.grid import SpeedGrid
+from nodes.zone_config import load as load_zone
+from tests.integration import fleet_harness as harness
+from tests.integration.conftest import Router
+from tests.integration.procs import Proc, ProcSet, free_port, python_argv
+
+pytestmark = pytest.mark.integration
+
+REPO = Path(__file__).resolve().parents[2]
+CASE1 = REPO / "configs" / "paper_case1.toml"
+ZONE = load_zone(CASE1)
+GRID: SpeedGrid = ZONE.round.grid
+MODELS = {vid: model for vid, model in ZONE.vehicle_ids()}  # the six vehicles of case 1
+CASE1_IDS = sorted(MODELS)
+PARTICIPANTS = [*CASE1_IDS, harness.DUMMY_ID]
+KILLED = "R018-1"  # without it the optimum moves (69.09 -> 67.73 km/h), so its absence shows
+ADDED, ADDED_MODEL = "bimodal-1", "bimodal"  # with it the optimum moves (69.09 -> 88.18 km/h)
+VICTIM = "R005-1"
+
+FLEET_READY_S = 90.0  # 8 Python processes booting on a busy 2-core machine
+DRIVER_TIMEOUT_S = 90.0
+CLI_EXIT_S = 30.0
+
+
+def cli_argv(*args: str) -> list[str]:
+    """argv of ``mpccsas ...`` (the console script runs ``nodes.cli:main``)."""
+    return python_argv("nodes.cli", *args)
+
+
+def close(a: float | None, b: float | None) -> bool:
+    return a is not None and b is not None and abs(a - b) <= harness.SPEED_TOLERANCE_KMH
+
+
+@dataclass
+class FleetRun:
+    """Where a test's fleet writes (``out``) and the process groups its driver reported."""
+
+    out: Path
+    pgids: list[int] = field(default_factory=list)
+
+
+@pytest.fixture
+def run(procs: ProcSet, tmp_path: Path) -> Iterator[FleetRun]:
+    """A fleet's output folder; at teardown nothing the test started may survive.
+
+    First the ``procs`` children are stopped (SIGTERM: a driver or launcher then stops its fleet
+    itself, ``Fleet.stop()`` in a ``finally``); then, as a last resort, whatever is left of the
+    reported process groups, and any process whose arguments name this test's folder, is
+    SIGKILLed. Tests assert that there was nothing to do.
+    """
+    fleet_run = FleetRun(tmp_path / "fleet")
+    try:
+        yield fleet_run
+    finally:
+        procs.stop_all()
+        harness.kill_groups(fleet_run.pgids)
+        harness.kill_pids(harness.live_pids_mentioning(str(fleet_run.out)))
+
+
+def run_driver(procs: ProcSet, run: FleetRun, router: Router, scenario: str, *extra: str) -> Proc:
+    """Run a fleet driver to the end; return it (exit code 0 checked, events readable)."""
+    argv = harness.driver_argv(router.endpoint, CASE1, run.out, scenario, "--timeout", str(DRIVER_TIMEOUT_S), *extra)
+    driver = procs.spawn(argv, f"driver-{scenario}")
+    try:
+        driver.wait_ready(FLEET_READY_S)
+        code = driver.wait(DRIVER_TIMEOUT_S + 30.0)
+    finally:
+        run.pgids.extend(e["pid"] for e in harness.events(driver, "spawned"))
+    assert code == 0, f"driver exited {code}: {harness.events(driver, 'error')}\n{driver.stderr_tail()}"
+    return driver
+
+
+def rounds_of(driver: Proc) -> list[dict[str, Any]]:
+    """The driver's round records in round order (a round waiting for late advice ends later)."""
+    records = sorted(harness.events(driver, "round"), key=lambda r: int(r["round"]))
+    assert len({r["round"] for r in records}) == len(records), "a round was recorded twice"
+    return records
+
+
+def assert_no_wrong_advice(driver: Proc, records: list[dict[str, Any]]) -> None:
+    """Every ok round's advice is the grid optimum of exactly its members (computed here, from
+    the models the test configured) and every member that adopted advice adopted that speed; no
+    vehicle adopted any advice for a round that was not ok (checked on all advice seen, late too).
+
+    A member may miss a round's advice (see :func:`reordered_genuine`: a result overtaken by the
+    next announce is dropped as stale), so "every member adopted" is not required: a missing
+    recommendation is not a wrong one.
+    """
+    models = {**MODELS, ADDED: ADDED_MODEL}
+    for rec in records:
+        if rec["status"] == "ok":
+            want = harness.oracle_kmh(rec["members"], models, GRID)
+            assert close(rec["advised_speed_kmh"], want), rec
+            assert close(rec["oracle_speed_kmh"], want), rec
+            assert all(close(speed, want) for speed in rec["adopted"].values()), rec
+            assert set(rec["adopted"]) <= set(rec["members"]), rec
+        else:
+            assert rec["status"] == "aborted", rec
+            assert rec["advised_speed_kmh"] is None and not rec["adopted"], rec
+    final = harness.one_event(driver, "done")["final"]
+    for rid, view in final.items():
+        if view["status"] == "ok":
+            want = harness.oracle_kmh(view["members"], models, GRID)
+            assert all(close(speed, want) for speed in view["adopted"].values()), (rid, view)
+        else:
+            assert not view["adopted"], f"advice adopted in round {rid}, which was {view['status']}"
+
+
+def assert_all_stopped(driver: Proc, pgids: list[int], *, killed: tuple[str, ...] = ()) -> None:
+    """After ``Fleet.stop()``: every child ended (SIGTERM -> exit 0, so none needed SIGKILL except
+    those the test killed) and no process of any process group the driver started is running."""
+    stopped = harness.one_event(driver, "stopped")["procs"]
+    assert set(stopped) >= {harness.BASE_ID, harness.DUMMY_ID, *CASE1_IDS}
+    for name, end in stopped.items():
+        assert end["code"] == (-signal.SIGKILL if name in killed else 0), (name, end)
+        assert not end["alive"], name
+    assert not driver.group_alive()
+    assert len(pgids) == len(stopped)
+    assert {pgid: harness.live_group_members(pgid) for pgid in pgids} == {pgid: [] for pgid in pgids}
+
+
+def reordered_genuine(line: str, replayed_round: int | None = None) -> bool:
+    """A rejection of a genuine base message that arrived out of order (not of an attack).
+
+    A node's state machine names the sender only for authenticated messages, so a rejection
+    with ``sender=base`` is of a message the base really signed: either the injector's replay of
+    ``replayed_round`` or a genuine one that arrived out of order. Zenoh orders samples per
+    subscriber, not across a node's announce and result subscribers, so a result or abort
+    published just before the next announce can arrive after it (and, at the dummy, which takes
+    no part in a ring round, a result can even overtake its own round's announce).
+    """
+    return ", sender=base," in line and (replayed_round is None or f"(round={replayed_round}," not in line)
+
+
+def log_lines(out: Path, node: str, needle: str) -> list[str]:
+    return [line for line in (out / "logs" / f"{node}.log").read_text().splitlines() if needle in line]
+
+
+# ------------------------------------------------------------------------------------ tests
+
+
+@pytest.mark.timeout(150)
+def test_case1_as_processes_gives_the_in_process_advice(procs: ProcSet, run: FleetRun, router: Router) -> None:
+    out = run.out
+    cli = procs.spawn(
+        cli_argv("fleet", "--config", str(CASE1), "--connect", router.endpoint, "--rounds", "20",
+                 "--period", "0.1", "--out", str(out), "--timeout", "90"),
+        "fleet-cli",
+    )  # fmt: skip
+    code = cli.wait(120.0)
+    # The launcher is gone, and so is every process it started (each had --key <out>/keys/...).
+    assert harness.live_pids_mentioning(str(out)) == []
+    assert (out / "fleet.json").is_file(), cli.stderr_tail()
+
+    report = json.loads((out / "fleet.json").read_text())
+    assert report["processes"] == {"vehicles": 6, "base": 1, "dummy": 1}
+    assert report["observer_rejected"] == {}
+    rounds = report["rounds"]
+    assert len(rounds) == 20
+    in_process = {small_case((1.0, 0.0), seed)["advised_speed_kmh"] for seed in (0, 1, 2)}
+    assert len(in_process) == 1, in_process
+    expected = in_process.pop()
+    assert close(expected, harness.oracle_kmh(CASE1_IDS, MODELS, GRID))
+    assert abs(expected - 69.09) < 0.01  # the paper's case 1
+    for rec in rounds:
+        assert rec["status"] == "ok", rec
+        assert rec["members"] == CASE1_IDS, rec
+        assert rec["M"] == GRID.m
+        assert close(rec["advised_speed_kmh"], expected), rec
+        assert close(rec["oracle_speed_kmh"], expected), rec
+        assert rec["dummy_used"] is False  # a ring has no sinks
+        # One share per ring edge (counted from the advice of those who adopted it), each at
+        # least the M ring elements it carries (8 bytes each); one aggregate per member.
+        assert 1 <= rec["messages"]["shares"] <= 6 and rec["messages"]["aggregates"] == 6, rec
+        assert rec["bytes"]["shares"] / rec["messages"]["shares"] >= 8 * GRID.m, rec
+        assert rec["bytes"]["aggregates"] > 0 and rec["bytes"]["control"] > 0, rec
+    assert [r["round"] for r in rounds] == sorted(r["round"] for r in rounds)
+    # A clean run rejects nothing (so the rejections counted in the injection test are the attack's).
+    for log in (out / "logs").glob("*.log"):
+        lines = [line for line in log.read_text().splitlines() if "rejected" in line]
+        assert [line for line in lines if not reordered_genuine(line)] == [], log.name
+    assert code == 0, cli.stderr_tail()  # the launcher's own check against its oracle agrees
+
+
+@pytest.mark.timeout(150)
+def test_killed_vehicle_leaves_only_correct_rounds(procs: ProcSet, run: FleetRun, router: Router) -> None:
+    driver = run_driver(procs, run, router, "kill", "--kill", KILLED, "--before", "3", "--after", "5")
+
+    action = harness.one_event(driver, "action")
+    assert action["action"] == "kill" and action["id"] == KILLED
+    assert action["code"] == -signal.SIGKILL
+    records = rounds_of(driver)
+    assert_no_wrong_advice(driver, records)
+    remaining = [v for v in CASE1_IDS if v != KILLED]
+    before = [r for r in records if r["round"] < action["round"]]
+    after = [r for r in records if r["round"] > action["round"]]
+    assert len([r for r in before if r["status"] == "ok"]) >= 3
+    assert all(r["members"] == CASE1_IDS for r in before if r["status"] == "ok")
+    # Rounds keep completing, for exactly the vehicles still there; their optimum differs from
+    # the full fleet's, so these rounds really were computed without the killed vehicle.
+    ok_after = [r for r in after if r["status"] == "ok"]
+    assert len(ok_after) >= 5
+    assert all(r["members"] == remaining for r in ok_after), [r["members"] for r in ok_after]
+    assert not close(harness.oracle_kmh(remaining, MODELS, GRID), harness.oracle_kmh(CASE1_IDS, MODELS, GRID))
+    # The round in flight at the kill (usually aborted: "member R018-1 left") gave no advice or
+    # the right one; that was checked with every other round above.
+    assert_all_stopped(driver, run.pgids, killed=(KILLED,))
+
+
+@pytest.mark.timeout(150)
+def test_vehicle_started_mid_run_joins_the_rounds(procs: ProcSet, run: FleetRun, router: Router) -> None:
+    driver = run_driver(procs, run, router, "add", "--add", f"{ADDED}:{ADDED_MODEL}",
+                        "--before", "3", "--after", "5")  # fmt: skip
+
+    action = harness.one_event(driver, "action")
+    assert action["action"] == "add" and action["id"] == ADDED
+    records = rounds_of(driver)
+    assert_no_wrong_advice(driver, records)
+    grown = sorted([*CASE1_IDS, ADDED])
+    assert not close(harness.oracle_kmh(grown, MODELS | {ADDED: ADDED_MODEL}, GRID),
+                     harness.oracle_kmh(CASE1_IDS, MODELS, GRID))  # fmt: skip
+    assert all(r["members"] == CASE1_IDS for r in records if r["round"] <= action["round"] and r["status"] == "ok")
+    # Once it is in, it stays in: every later ok round has exactly the seven, and the new
+    # vehicle adopts advice (correct advice: every adoption was checked above).
+    first = min(r["round"] for r in records if ADDED in r["members"])
+    joined = [r for r in records if r["round"] >= first and r["status"] == "ok"]
+    assert len(joined) >= 5
+    assert all(r["members"] == grown for r in joined), [r["members"] for r in joined]
+    assert any(ADDED in r["adopted"] for r in joined)
+    assert_all_stopped(driver, run.pgids)
+
+
+@pytest.mark.timeout(150)
+def test_bad_messages_are_rejected_and_change_no_result(procs: ProcSet, run: FleetRun, router: Router) -> None:
+    """Garbage, truncated frames, stale replays, forged keys, a key not in the CA and member
+    tokens without a vehicle certificate (see ``fleet_harness._inject``): every one is rejected
+    and logged by the node it was addressed to, and no round is lost or changed.
+
+    Not sent: a forged share for a round one to four ahead. The vehicle machine buffers early
+    shares by (round, claimed sender) and keeps the first, so if the real share of that round
+    also arrives before its announce (zenoh does not order a node's share and announce
+    subscribers) it is refused and the round times out: a denial of service in the core
+    (``mpccsas/vehicle.py``), outside these tests' remit. It can never give a wrong result.
+    """
+    out = run.out
+    driver = run_driver(procs, run, router, "inject", "--victim", VICTIM, "--before", "2", "--after", "3")
+
+    action = harness.one_event(driver, "action")
+    assert action["action"] == "inject" and action["code"] == 0, (action, (out / "logs" / "injector.log").read_text())
+    report = action["report"]
+    sent = report["sent"]
+    assert len(sent) >= 20
+    records = rounds_of(driver)
+    # Nothing the injector sent changed a result, made a round fail, or got an id admitted.
+    assert all(r["status"] == "ok" for r in records), [
+        (r["round"], r["reason"]) for r in records if r["status"] != "ok"
+    ]
+    assert all(r["members"] == CASE1_IDS for r in records)
+    assert_no_wrong_advice(driver, records)
+    assert len([r for r in records if r["round"] > action["round"]]) >= 3
+    assert report["round"] in {r["round"] for r in records}  # the round under attack completed
+
+    # Every payload was rejected, and logged, by every node it was addressed to.
+    want = harness.expected_rejections(sent, VICTIM, PARTICIPANTS)
+    lines = {node: [line for line in log_lines(out, node, "rejected: ")
+                    if not reordered_genuine(line, report["replayed_round"])] for node in want}  # fmt: skip
+    got = {node: len(found) for node, found in lines.items()}
+    assert got == want, {node: lines[node] for node in want if got[node] != want[node]}
+    base_log = (out / "logs" / "base.log").read_text()
+    for rogue in harness.TOKEN_IDS:
+        assert f"rejected: member {rogue}: no valid vehicle certificate; not admitted" in base_log
+    # The rogue's certificate was fetched (it was served) and refused as not from the fleet CA.
+    assert report["cert_queries"] >= 1
+    assert "rejected certificate for mallory" in base_log
+    assert log_lines(out, VICTIM, "rejected certificate for mallory")
+    # The launcher's observer refused the forged report and advice, and counted the garbage.
+    rejected = harness.one_event(driver, "done")["observer_rejected"]
+    assert rejected.get("report", 0) >= 1 and rejected.get("advice", 0) >= 1, rejected
+    assert rejected.get("malformed", 0) >= 8, rejected
+    assert_all_stopped(driver, run.pgids)
+
+
+@pytest.mark.timeout(120)
+def test_interrupted_fleet_cli_leaves_no_process(procs: ProcSet, run: FleetRun, router: Router) -> None:
+    out = run.out
+    # Readiness from outside: the six vehicles' liveliness tokens.
+    members = "mpccsas/zone-0/member/*"
+    watch = procs.spawn(python_argv("tests.integration.procs", "probe", "--connect", router.endpoint, "watch", members),
+                        "watch")  # fmt: skip
+    watch.wait_ready(15.0)
+    cli = procs.spawn(
+        cli_argv("fleet", "--config", str(CASE1), "--connect", router.endpoint, "--rounds", "100000",
+                 "--period", "0.1", "--out", str(out)),
+        "fleet-cli",
+    )  # fmt: skip
+    alive = {watch.wait_event("alive", FLEET_READY_S)["key"] for _ in CASE1_IDS}
+    assert alive == {f"mpccsas/zone-0/member/{v}" for v in CASE1_IDS}
+    # Base, dummy and six vehicles are running (so the scan below can see a leftover).
+    assert len(set(harness.live_pids_mentioning(str(out))) - {cli.pid}) == 8
+
+    cli.send_signal(signal.SIGTERM)
+    assert cli.wait(CLI_EXIT_S) == 130
+    assert {watch.wait_event("gone", CLI_EXIT_S)["key"] for _ in CASE1_IDS} == alive
+    assert harness.live_pids_mentioning(str(out)) == []
+    assert not cli.group_alive()
+
+
+BAD_CONFIGS = {
+    "unknown key": ("[zone]\nid = 'zone-0'\n[round]\nm = 10\nspeed = 3\n[[fleet]]\nmodel = 'R004'\n",
+                    "round: unknown keys ['speed']"),
+    "bad mapping length": ("[round]\nmapping = [1.0]\n[[fleet]]\nmodel = 'R004'\n",
+                           "round.mapping: must be [a, b], got [1.0]"),
+    "non-positive mapping": ("[round]\nmapping = [0.0, 1.0]\n[[fleet]]\nmodel = 'R004'\n",
+                             "mapping must have finite a > 0"),
+    "no fleet": ("[zone]\nid = 'zone-0'\n", "has no [[fleet]] entries"),
+}  # fmt: skip
+
+
+@pytest.mark.timeout(60)
+def test_fleet_cli_rejects_bad_configs_with_exit_2(procs: ProcSet, tmp_path: Path) -> None:
+    cases: dict[str, tuple[Path, str]] = {"missing file": (tmp_path / "absent.toml", "no such file")}
+    for name, (text, message) in BAD_CONFIGS.items():
+        path = tmp_path / f"{name.replace(' ', '-')}.toml"
+        path.write_text(text)
+        cases[name] = (path, message)
+    # No router anywhere: a config error must be reported before any connection is tried.
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    running = {
+        name: procs.spawn(cli_argv("fleet", "--config", str(path), "--connect", endpoint, "--out",
+                                   str(tmp_path / "out" / name.replace(" ", "-"))), name)
+        for name, (path, _) in cases.items()
+    }  # fmt: skip
+    for name, proc in running.items():
+        assert proc.wait(CLI_EXIT_S) == 2, (name, proc.stderr_tail())
+        err = proc.stderr_tail()
+        assert "mpccsas fleet: configuration error:" in err and cases[name][1] in err, (name, err)
+        assert "Traceback" not in err, (name, err)
+
+
+@pytest.mark.timeout(60)
+def test_fleet_cli_fails_fast_when_the_router_is_unreachable(procs: ProcSet, run: FleetRun) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"  # nothing listens there
+    out = run.out
+    cli = procs.spawn(cli_argv("fleet", "--config", str(CASE1), "--connect", endpoint, "--out", str(out)), "fleet-cli")
+    # zenoh gives up at once; the bound is Python's start-up on a busy machine, not a wait.
+    code = cli.wait(CLI_EXIT_S)
+    err = cli.stderr_tail()
+    assert code == 3, err  # the documented "cannot reach the router"
+    assert f"mpccsas fleet: cannot open the zenoh session: Unable to connect to any of [Single({endpoint})]" in err
+    assert "Traceback" not in err, err
+    assert harness.live_pids_mentioning(str(out)) == []  # it started nothing
