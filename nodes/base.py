@@ -116,10 +116,16 @@ class BaseNode:
                 if getattr(decoded[1], "round_id", None) == self.timing.round_id:
                     self.timing.aggregate_bytes += len(item.payload)
                 sender, message = decoded
+                t0 = time.time()
                 try:
                     self._emit(self.machine.handle(message, time.monotonic(), sender))
                 except MpccsasError as exc:
                     self.rt.reject(str(exc))
+                self.rt.log.debug(
+                    "aggregate from %s: queued %.2f ms after announce, picked up %.2f ms later, handled in %.2f ms",
+                    sender, (item.t_wall - self.timing.announce_wall) * 1e3, (t0 - item.t_wall) * 1e3,
+                    (time.time() - t0) * 1e3,
+                )  # fmt: skip
         elif item.tag == "graph":
             self._on_graph(item)
 

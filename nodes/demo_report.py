@@ -148,7 +148,7 @@ def draw_plots(report: dict[str, Any], baseline: dict[str, Any], advised: dict[s
     ax.set_xticks(x, classes)
     ax.set_ylabel("CO2 (g/km), measured by SUMO")
     ax.set_title(f"CO2 per km by vehicle class: {report['co2']['saving_pct']:.1f}% saved over all cars")
-    ax.legend()
+    ax.legend(loc="upper left")
     fig.tight_layout()
     fig.savefig(paths[1], dpi=110)
     plt.close(fig)
