@@ -20,7 +20,7 @@ from .errors import MpccsasError
 from .events import Advice, Decided, Output, Rejected, RoundFailed
 from .graph import Digraph
 from .messages import Abort, Aggregate, Announce, Message, Result, Share, kind_of
-from .vehicle import _Participant
+from .vehicle import ParticipantMachine
 
 
 @dataclass(slots=True)
@@ -49,7 +49,7 @@ class FakeLink:
         self,
         base: BaseStationMachine,
         keyrings: dict[str, Keyring],
-        participants: dict[str, _Participant],
+        participants: dict[str, ParticipantMachine],
         *,
         shuffle: np.random.Generator | None = None,
     ) -> None:

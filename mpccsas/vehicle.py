@@ -97,7 +97,7 @@ class _Round:
     ended_by: Message | None = None
 
 
-class _Participant:
+class ParticipantMachine:
     """Shared machinery of vehicles and the dummy: round tracking, buffering, aggregation."""
 
     def __init__(self, node_id: str, base_id: str, sealer: Sealer) -> None:
@@ -296,23 +296,23 @@ class _Participant:
 
 
 # Any: each handler takes the one message kind its table entry is keyed by.
-_Handler = Callable[[_Participant, Any, float], list[Output]]
+_Handler = Callable[[ParticipantMachine, Any, float], list[Output]]
 _TABLE: dict[tuple[Phase, Kind], _Handler] = {
-    (Phase.SHARING, Kind.SHARE): _Participant._on_share,
-    (Phase.AWAITING_RESULT, Kind.SHARE): _Participant._on_duplicate_share,
-    (Phase.DONE, Kind.SHARE): _Participant._on_duplicate_share,
-    (Phase.AWAITING_RESULT, Kind.RESULT): _Participant._on_result,
-    (Phase.DONE, Kind.RESULT): _Participant._on_repeat,
-    (Phase.SHARING, Kind.ABORT): _Participant._on_abort,
-    (Phase.AWAITING_RESULT, Kind.ABORT): _Participant._on_abort,
-    (Phase.IDLE, Kind.RESULT): _Participant._on_observed,
-    (Phase.IDLE, Kind.ABORT): _Participant._on_observed,
-    (Phase.ABORTED, Kind.ABORT): _Participant._on_repeat,
+    (Phase.SHARING, Kind.SHARE): ParticipantMachine._on_share,
+    (Phase.AWAITING_RESULT, Kind.SHARE): ParticipantMachine._on_duplicate_share,
+    (Phase.DONE, Kind.SHARE): ParticipantMachine._on_duplicate_share,
+    (Phase.AWAITING_RESULT, Kind.RESULT): ParticipantMachine._on_result,
+    (Phase.DONE, Kind.RESULT): ParticipantMachine._on_repeat,
+    (Phase.SHARING, Kind.ABORT): ParticipantMachine._on_abort,
+    (Phase.AWAITING_RESULT, Kind.ABORT): ParticipantMachine._on_abort,
+    (Phase.IDLE, Kind.RESULT): ParticipantMachine._on_observed,
+    (Phase.IDLE, Kind.ABORT): ParticipantMachine._on_observed,
+    (Phase.ABORTED, Kind.ABORT): ParticipantMachine._on_repeat,
 }
 """Legal (phase, kind) pairs for the current round; any other pair raises."""
 
 
-class VehicleMachine(_Participant):
+class VehicleMachine(ParticipantMachine):
     """A member vehicle. ``cost`` maps grid speeds (km/h) to its private cost.
 
     ``draw`` supplies uniform ring elements (a CSPRNG in production); ``real_rng`` is only used
@@ -376,7 +376,7 @@ class VehicleMachine(_Participant):
         return [Advice(a.round_id, speed, index)]
 
 
-class DummyMachine(_Participant):
+class DummyMachine(ParticipantMachine):
     """The base station's dummy vehicle: out-neighbour of members that have none.
 
     It holds no secret (contributes zero) and never sees a result's meaning.

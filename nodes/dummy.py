@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import argparse
 
-from mpccsas.vehicle import DummyMachine, _Participant
+from mpccsas.vehicle import DummyMachine, ParticipantMachine
 
 from .runtime import NodeRuntime
 from .vehicle import add_common, serve
@@ -18,7 +18,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    def make(rt: NodeRuntime, a: argparse.Namespace) -> _Participant:
+    def make(rt: NodeRuntime, a: argparse.Namespace) -> ParticipantMachine:
         return DummyMachine(rt.keys.identity.node_id, a.base_id, rt.keyring)
 
     return serve(args, "dummy", make)

@@ -17,7 +17,7 @@ from mpccsas.errors import ConfigError, MpccsasError
 from mpccsas.events import Advice, Output, Rejected, RoundFailed
 from mpccsas.messages import MESSAGE_TYPES, Announce, Message, Share
 from mpccsas.sharing import bytes_source
-from mpccsas.vehicle import VehicleMachine, _Participant
+from mpccsas.vehicle import ParticipantMachine, VehicleMachine
 
 from . import lifecycle, reports, topics, zconfig
 from .keys import load
@@ -28,7 +28,7 @@ MAX_WAIT_S = 1.0
 """Longest the loop blocks without a message; a stop signal delivered to one of zenoh's
 threads is only acted on when the main thread wakes."""
 
-MachineFactory = Callable[[NodeRuntime, argparse.Namespace], _Participant]
+MachineFactory = Callable[[NodeRuntime, argparse.Namespace], ParticipantMachine]
 
 
 def add_common(parser: argparse.ArgumentParser) -> None:
@@ -47,7 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 class ParticipantNode:
     """Feeds authenticated frames to a vehicle or dummy machine and publishes what it returns."""
 
-    def __init__(self, rt: NodeRuntime, machine: _Participant, base_id: str) -> None:
+    def __init__(self, rt: NodeRuntime, machine: ParticipantMachine, base_id: str) -> None:
         self.rt = rt
         self.machine = machine
         self.base_id = base_id
@@ -130,7 +130,7 @@ def serve(args: argparse.Namespace, role: str, make_machine: MachineFactory) -> 
 def run(args: argparse.Namespace) -> int:
     model = resolve_model(args.model)
 
-    def make(rt: NodeRuntime, a: argparse.Namespace) -> _Participant:
+    def make(rt: NodeRuntime, a: argparse.Namespace) -> ParticipantMachine:
         # Shares must come from a CSPRNG: os.urandom, not a seeded Generator.
         draw = bytes_source(os.urandom)
         return VehicleMachine(
