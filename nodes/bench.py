@@ -47,6 +47,7 @@ from . import bench_fleet, bench_micro, bench_report, lifecycle
 from .bench_fanout import BenchError
 from .output import console, write_json
 from .procs import ProcError
+from .router import RouterStartError, embedded_router
 from .runtime import express_from_env
 
 T = TypeVar("T")
@@ -250,7 +251,7 @@ def run(args: argparse.Namespace) -> int:
     doc: dict[str, Any] = {"bench": "mpccsas", "host": host_info(), "config": _config(settings)}
     try:
         run_.step(f"starting a router (work folder {run_.work})")
-        with bench_fleet.embedded_router(run_.work) as (endpoint, _router):
+        with embedded_router(run_.work) as (endpoint, _router):
             doc["router_endpoint"] = endpoint
             doc["fanout_vs_round"], doc["express"] = run_.networked(endpoint)
         run_.step("router stopped; in-process sections")
@@ -269,7 +270,7 @@ def run(args: argparse.Namespace) -> int:
         shutil.rmtree(run_.work, ignore_errors=True)
         console.print("interrupted: every process the bench started has been stopped; no bench.json written")
         return 130
-    except (BenchError, ProcError) as exc:  # the router did not start: nothing to measure
+    except (BenchError, ProcError, RouterStartError) as exc:  # no router: nothing to measure
         console.print(f"[red]bench failed:[/] {exc}")
         return 1
     doc["host"]["load_avg_end"] = list(os.getloadavg())

@@ -45,10 +45,9 @@ import os
 import platform
 import queue
 import signal
-import socket
 import subprocess
 import sys
-import threading
+import tempfile
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -65,11 +64,11 @@ from nodes.lifecycle import (
     ExitCode,
     install_signal_handlers,
     open_session,
-    parse_ready,
     ready,
     run_node,
     setup_logging,
 )
+from nodes.router import embedded_router
 
 NODE = "bench-fanout"
 PING_KEY = "bench/ping"
@@ -378,48 +377,6 @@ def _run_rounds(
     return times, lost
 
 
-@contextlib.contextmanager
-def _own_router(port_attempts: int = 3) -> Iterator[str]:
-    """Start ``python -m nodes.router`` on a free loopback port; yield its endpoint; stop it.
-
-    Raises:
-        BenchError: if it does not start (after ``port_attempts`` ports found taken).
-    """
-    for _ in range(port_attempts):
-        with socket.socket() as sock:
-            sock.bind(("127.0.0.1", 0))
-            port = sock.getsockname()[1]
-        endpoint = f"tcp/127.0.0.1:{port}"
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "nodes.router", "--listen", endpoint, "--log-level", "WARNING"],
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.PIPE,
-            env=_child_env(),
-            text=True,
-        )
-        try:
-            assert proc.stdout is not None
-            # Its first line is the ready line, unless it exits (e.g. the port was taken).
-            if parse_ready(proc.stdout.readline()) is None:
-                if proc.wait(timeout=10) == ExitCode.CANNOT_CONNECT:
-                    continue
-                raise BenchError(f"router did not start (exit code {proc.returncode})")
-            # Keep draining its stdout (zenoh logs there when RUST_LOG is set): a full pipe
-            # would block the router.
-            threading.Thread(target=proc.stdout.read, name="router-stdout", daemon=True).start()
-            yield endpoint
-            return
-        finally:
-            if proc.poll() is None:
-                proc.terminate()
-                try:
-                    proc.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait()
-    raise BenchError(f"no free port for the router after {port_attempts} attempts")
-
-
 def run_bench(
     ns: Sequence[int] = DEFAULT_NS,
     *,
@@ -440,7 +397,10 @@ def run_bench(
         ConfigError: if ``connect`` is not a valid endpoint.
     """
     with contextlib.ExitStack() as stack:
-        endpoint = connect if connect is not None else stack.enter_context(_own_router())
+        if connect is None:
+            logs = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="mpccsas-fanout-")))
+            connect, _router = stack.enter_context(embedded_router(logs))
+        endpoint = connect
         config = zconfig.build_config(zconfig.client_options([endpoint]))
         session = stack.enter_context(open_session(config))
         results = [

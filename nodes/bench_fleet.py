@@ -1,7 +1,7 @@
 """The networked measurements of ``mpccsas bench``: a router of its own, the bare zenoh fan-out
 floor and the protocol round latency of a static fleet of real processes.
 
-- :func:`embedded_router` starts ``python -m nodes.cli router`` on a free loopback port (a new
+- :func:`nodes.router.embedded_router` starts ``python -m nodes.cli router`` on a free loopback port (a new
   port if the one picked was taken meanwhile) and stops it on exit, however the block ends.
 - :func:`measure_floor` runs :func:`nodes.bench_fanout.measure`: one put to N responder
   processes, N replies back (its responders share our process group and die with us).
@@ -16,11 +16,9 @@ at the base station's decision instead.
 
 from __future__ import annotations
 
-import contextlib
 import logging
-import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -31,14 +29,12 @@ from mpccsas.experiments import PAPER_TYPES
 from . import bench_fanout, zconfig
 from .bench_fanout import BenchError
 from .fleet import BASE_ID, Fleet, collect
-from .lifecycle import ExitCode, open_session
+from .lifecycle import open_session
 from .observer import Observer, RoundView
-from .procs import Proc, ProcError, free_port, spawn
+from .procs import ProcError
 from .runtime import EXPRESS_ENV, NodeRuntime
 from .zone_config import load as load_zone
 
-ROUTER_ATTEMPTS = 3
-ROUTER_READY_S = 30.0
 ROUND_TIMEOUT_S = 5.0
 """The zone's round deadline: generous, a round that needs it is an outlier anyway."""
 SPEED_TOLERANCE_KMH = 1e-6
@@ -58,34 +54,6 @@ def stats_ms(samples_ms: Sequence[float]) -> dict[str, float]:
         "min_ms": float(a.min()),
         "max_ms": float(a.max()),
     }
-
-
-@contextlib.contextmanager
-def embedded_router(log_dir: Path) -> Iterator[tuple[str, Proc]]:
-    """Start a router on a free port of 127.0.0.1; yield ``(endpoint, proc)``; stop it.
-
-    Raises:
-        BenchError: if no attempt becomes ready (each attempt's port may be taken by then).
-    """
-    for attempt in range(ROUTER_ATTEMPTS):
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
-        argv = [sys.executable, "-m", "nodes.cli", "router", "--listen", endpoint, "--log-level", "WARNING"]
-        proc = spawn(argv, f"router-{attempt}", stderr_path=log_dir / "router.log")
-        try:
-            proc.wait_ready(ROUTER_READY_S)
-        except ProcError as exc:
-            if proc.stop() == ExitCode.CANNOT_CONNECT:  # the port was taken meanwhile: try another
-                continue
-            raise BenchError(f"the router did not start: {exc}") from exc
-        except BaseException:
-            proc.stop()
-            raise
-        try:
-            yield endpoint, proc
-        finally:
-            proc.stop()
-        return
-    raise BenchError(f"no free port for the router after {ROUTER_ATTEMPTS} attempts")
 
 
 def measure_floor(endpoint: str, n: int, *, express: bool, reps: int, warmup: int) -> dict[str, Any]:

@@ -10,6 +10,7 @@ DIR/report.json and PNG plots, and prints a short summary.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import time
@@ -28,7 +29,8 @@ from .highway_config import HighwayConfig, load_highway_config
 from .models import resolve_model
 from .observer import Observer
 from .output import console, write_json
-from .procs import Proc, free_port, spawn
+from .procs import Proc, spawn
+from .router import embedded_router
 from .runtime import NodeRuntime
 from .zone_config import load as load_zone
 
@@ -123,23 +125,20 @@ def run(args: argparse.Namespace) -> int:
     # Before the first child: children run in their own process groups, so a stop signal that
     # killed this process outright would leave them running (the baseline bridge included).
     lifecycle.install_signal_handlers()
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router: Proc | None = None
-    fleet = Fleet(zone, args.config, [endpoint], out, zone.period_s, args.log_level)
-    bridge: Proc | None = None
     try:
-        with console.status(f"baseline: {args.duration:.0f} s of traffic with no advice"):
-            _run_child(
-                ["bridge", *common, "--no-advice", "--out", str(out / "baseline.json")], "bridge-baseline", logs, 600
+        with contextlib.ExitStack() as stack:  # unwinds last-started first: bridge, fleet, router
+            with console.status(f"baseline: {args.duration:.0f} s of traffic with no advice"):
+                baseline_argv = ["bridge", *common, "--no-advice", "--out", str(out / "baseline.json")]
+                _run_child(baseline_argv, "bridge-baseline", logs, 600)
+            endpoint, _router = stack.enter_context(embedded_router(logs))
+            fleet = Fleet(zone, args.config, [endpoint], out, zone.period_s, args.log_level)
+            stack.callback(fleet.stop)
+            schedule = ("--schedule", "period") if args.realtime else ("--schedule", "step")
+            fleet.start_services(min_members=1, extra_base_args=schedule)
+            bridge_key = fleet.provisioner.issue(BRIDGE_ID, "bridge")
+            session = stack.enter_context(
+                lifecycle.open_session(zconfig.build_config(zconfig.client_options([endpoint])))
             )
-        router = spawn([sys.executable, "-m", "nodes.cli", "router", "--listen", endpoint, "--log-level", "WARNING"],
-                       "router", stderr_path=logs / "router.log")  # fmt: skip
-        router.wait_ready(30)
-        schedule = ("--schedule", "period") if args.realtime else ("--schedule", "step")
-        fleet.start_services(min_members=1, extra_base_args=schedule)
-        bridge_key = fleet.provisioner.issue(BRIDGE_ID, "bridge")
-        config = zconfig.build_config(zconfig.client_options([endpoint]))
-        with lifecycle.open_session(config) as session:
             rt = NodeRuntime(session, zone.zone, fleet.observer_keys(), log)
             observer = Observer(rt, BASE_ID)
             launcher = Launcher(fleet, models, rt)
@@ -150,6 +149,7 @@ def run(args: argparse.Namespace) -> int:
                 bridge_argv.append("--realtime")
             bridge = spawn([sys.executable, "-m", "nodes.cli", *bridge_argv], BRIDGE_ID,
                            stderr_path=logs / "bridge.log")  # fmt: skip
+            stack.callback(bridge.stop)
             bridge.wait_ready(60)
             rt.ensure_keys([BRIDGE_ID])
             _drive(rt, observer, launcher, bridge, steps)
@@ -161,12 +161,6 @@ def run(args: argparse.Namespace) -> int:
     except lifecycle.Terminated:
         console.print("interrupted: stopping every process")
         return 130
-    finally:
-        if bridge is not None:
-            bridge.stop()
-        fleet.stop()
-        if router is not None:
-            router.stop()
     baseline = json.loads((out / "baseline.json").read_text())
     advised = json.loads((out / "advised.json").read_text())
     report = build_report(
