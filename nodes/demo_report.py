@@ -42,11 +42,9 @@ def _round_rows(views: dict[int, RoundView], car_type: dict[str, str], models: d
         row: dict[str, Any] = {"round": rid, "status": rep["status"], "members": len(members),
                                "member_ids": members, "epoch": rep["epoch"]}  # fmt: skip
         if rep["status"] == "ok":
-            speeds = {round(v.advice[m]["speed"], 9) for m in members if m in v.advice}
+            s_hat, _, row["latency_ms"] = v.adopted()
             row["advice_complete"] = set(v.advice) >= set(members)
-            row["advised_kmh"] = s_hat = speeds.pop() if len(speeds) == 1 else None
-            times = [v.advice[m]["t"] for m in members if m in v.advice]
-            row["latency_ms"] = (max(times) - rep["t_announce"]) * 1e3 if times else None
+            row["advised_kmh"] = s_hat
             ms = [models[car_type[m]] for m in members if m in car_type]
             if s_hat is not None and len(ms) == len(members):
                 row["oracle_kmh"] = grid_optimum(ms, grid)[1]

@@ -148,16 +148,9 @@ class Fleet:
         assert view.report is not None
         rep = view.report
         members = list(rep["members"])
-        advised: float | None = None
-        agree = True
-        latency_ms = (rep["t_end"] - rep["t_announce"]) * 1e3
-        if rep["status"] == "ok" and members:
-            speeds = {round(view.advice[m]["speed"], 9) for m in members if m in view.advice}
-            agree = len(speeds) == 1 and set(view.advice) >= set(members)
-            advised = speeds.pop() if len(speeds) == 1 else None
-            times = [view.advice[m]["t"] for m in members if m in view.advice]
-            if times:
-                latency_ms = (max(times) - rep["t_announce"]) * 1e3
+        advised, agree, latency = view.adopted()
+        # an aborted round (or one whose advice never came) ends at the base station's report
+        latency_ms = latency if latency is not None else (rep["t_end"] - rep["t_announce"]) * 1e3
         oracle = None
         known = [m for m in members if m in self.models]
         if members and len(known) == len(members):

@@ -40,6 +40,21 @@ class RoundView:
     def members(self) -> list[str]:
         return list(self.report["members"]) if self.report else []
 
+    def adopted(self) -> tuple[float | None, bool, float | None]:
+        """What the members adopted: (the common advised speed or None, whether every member
+        reported the same one, ms from the announce to the last member's result).
+
+        Speeds are compared to 1e-9 km/h: every member decodes the same grid point."""
+        if self.report is None or self.report["status"] != "ok":
+            return None, True, None
+        members = self.members
+        speeds = {round(self.advice[m]["speed"], 9) for m in members if m in self.advice}
+        times = [self.advice[m]["t"] for m in members if m in self.advice]
+        agree = len(speeds) == 1 and set(self.advice) >= set(members)
+        advised = next(iter(speeds)) if len(speeds) == 1 else None
+        latency = (max(times) - self.report["t_announce"]) * 1e3 if times else None
+        return advised, agree, latency
+
     def complete(self) -> bool:
         """Reported, and (for an ok round) every member's advice is in."""
         if self.report is None:
