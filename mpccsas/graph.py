@@ -100,5 +100,20 @@ class Digraph:
         v's partial sum) plus everyone who sent v a share and everyone v sent one to."""
         return frozenset((BASE_STATION, *self.in_neighbours(v), *self.out[v]))
 
+    def coalition_sizes(self, *, base_side: Iterable[str] = ()) -> dict[str, int]:
+        """For every node not on the base station's side: how many parties the smallest
+        coalition that can expose it has (the base station, counted once, with every node in
+        ``base_side``, e.g. the dummy, which runs at the base station, plus its other in- and
+        out-neighbours). 1 means the base station alone could reconstruct that vehicle's vector.
+        """
+        side = set(base_side)
+        sizes: dict[str, int] = {}
+        for v in self.nodes:
+            if v in side:
+                continue
+            others = {u for u in self.exposure(v) if u != BASE_STATION and u not in side}
+            sizes[v] = 1 + len(others)
+        return sizes
+
     def to_wire(self) -> dict[str, list[str]]:
         return {v: list(self.out[v]) for v in self.nodes}

@@ -85,6 +85,7 @@ class _Timing:
     aggregate_bytes: int = 0
     control_bytes: int = 0
     round_id: int = -1
+    coalitions: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass(slots=True)
@@ -216,8 +217,17 @@ class BaseNode:
         except MpccsasError as exc:
             self.rt.log.error("cannot start a round: %s", exc)
             return
-        self.timing = _Timing(time.time(), self.bridge_epoch, round_id=rid)
+        self.timing = _Timing(time.time(), self.bridge_epoch, round_id=rid, coalitions=self._coalitions())
         self._emit(outputs)
+
+    def _coalitions(self) -> dict[str, int]:
+        """The round's exposure coalition size per member (DESIGN §6): the graph it announced,
+        with the dummy counted as part of the base station."""
+        a = self.machine.current
+        if a is None:
+            return {}
+        graph = Digraph.from_edges([v for v, _ in a.graph], dict(a.graph))
+        return graph.coalition_sizes(base_side=[a.dummy] if a.dummy else [])
 
     def _emit(self, outputs: list[Output]) -> None:
         for o in outputs:
@@ -242,6 +252,8 @@ class BaseNode:
             "t_announce": self.timing.announce_wall, "t_end": time.time(), "epoch": self.timing.epoch,
             "M": a.grid_m if a is not None else 0, "dummy": a.dummy if a is not None else None,
             "aggregate_bytes": self.timing.aggregate_bytes, "control_bytes": self.timing.control_bytes,
+            "min_coalition": min(self.timing.coalitions.values(), default=0),
+            "exposed_to_base": sorted(v for v, n in self.timing.coalitions.items() if n <= 1),
         }  # fmt: skip
         self.rt.publish(topics.report(self.rt.zone), reports.pack(self.rt.keys.identity, body))
 

@@ -42,6 +42,8 @@ def _round_rows(views: dict[int, RoundView], car_type: dict[str, str], models: d
         row: dict[str, Any] = {"round": rid, "status": rep["status"], "members": len(members),
                                "member_ids": members, "epoch": rep["epoch"]}  # fmt: skip
         if rep["status"] == "ok":
+            row["min_coalition"] = rep.get("min_coalition")
+            row["exposed_to_base"] = list(rep.get("exposed_to_base", []))
             s_hat, _, row["latency_ms"] = v.adopted()
             row["advice_complete"] = set(v.advice) >= set(members)
             row["advised_kmh"] = s_hat
@@ -105,6 +107,11 @@ def build_report(*, scenario: str, cfg: HighwayConfig, zone: ZoneConfig, seed: i
         "travel_time": {"baseline_s": b["mean_travel_time_s"], "advised_s": a["mean_travel_time_s"]},
         "bytes_per_round": {
             k: float(np.mean([r["bytes"][k] for r in ok])) if ok else 0.0 for k in ("shares", "aggregates", "control")
+        },
+        "privacy": {
+            # the smallest coalition (base station + neighbours) that could expose a member
+            "min_coalition": min((r["min_coalition"] for r in ok if r.get("min_coalition")), default=None),
+            "rounds_with_a_member_exposed_to_the_base_alone": sum(1 for r in ok if r.get("exposed_to_base")),
         },
         "mask": zone.round.mask.value,
         "coverage_m": [cfg.coverage.start_m, cfg.coverage.end_m],

@@ -160,6 +160,7 @@ class Fleet:
             "advised_speed_kmh": advised, "oracle_speed_kmh": oracle, "latency_ms": latency_ms,
             "bytes": dict(view.bytes), "messages": dict(view.messages), "reason": rep["reason"],
             "advice_agree": agree, "dummy_used": rep["dummy"] is not None,
+            "min_coalition": rep.get("min_coalition"), "exposed_to_base": rep.get("exposed_to_base", []),
         }  # fmt: skip
 
 

@@ -79,3 +79,12 @@ def test_from_edges_rejects_bad_graphs() -> None:
         Digraph.from_edges(["a"], {"a": ["a"]})
     with pytest.raises(ConfigError, match="unknown"):
         Digraph.from_edges(["a"], {"q": ["a"]})
+
+
+def test_coalition_sizes_count_the_dummy_as_the_base_station() -> None:
+    ring = Digraph.ring(["a", "b", "c"])
+    assert ring.coalition_sizes() == {"a": 3, "b": 3, "c": 3}  # base + in + out
+    # c hears nobody and tells only the dummy: the base station alone could rebuild its vector
+    lonely = Digraph.from_edges(["a", "b", "c"], {"a": ["b"], "b": ["a"]}).with_dummy("dummy")
+    sizes = lonely.coalition_sizes(base_side=["dummy"])
+    assert sizes == {"a": 2, "b": 2, "c": 1} and "dummy" not in sizes
