@@ -230,8 +230,13 @@ class ParticipantMachine:
         return [RoundFailed(ab.round_id, f"aborted by base: {ab.reason}")]
 
     def _on_repeat(self, msg: Message, now: float) -> list[Output]:
-        """A result or abort after the round ended: only an exact repeat is harmless."""
-        if self._current().ended_by == msg:
+        """A result or abort after the round ended: only an exact repeat is harmless, and the
+        base station's abort of a round our own deadline already ended is its confirmation."""
+        r = self._current()
+        if r.ended_by == msg:
+            return []
+        if isinstance(msg, Abort) and r.ended_by is None:
+            r.ended_by = msg
             return []
         raise self._error(f"{kind_of(msg).value} conflicts with how the round ended", msg)
 

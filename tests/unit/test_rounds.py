@@ -327,3 +327,15 @@ def test_a_forged_early_share_cannot_take_the_real_ones_place() -> None:
         parts["b"].handle(forged, 0.0, "a")  # before b saw the announce
     assert parts["b"].handle(real, 0.0, "a") == []  # the real one is still buffered
     assert any(isinstance(m, Aggregate) for m in parts["b"].handle(a, 0.0, "base"))
+
+
+def test_the_bases_abort_after_our_own_deadline_is_accepted_quietly() -> None:
+    fleet = [("a", TABLE_I["R004"]), ("b", TABLE_I["R005"])]
+    _, base, parts = build(fleet, RoundParams(timeout_s=1.0), dummy=False)
+    a = _announce_for(base, ["a", "b"])
+    parts["a"].handle(a, 0.0, "base")
+    assert isinstance(parts["a"].tick(2.0)[0], RoundFailed)
+    assert parts["a"].handle(Abort(a.round_id, "deadline passed"), 2.1, "base") == []
+    assert parts["a"].handle(Abort(a.round_id, "deadline passed"), 2.2, "base") == []  # a repeat
+    with pytest.raises(RemoteProtocolError, match="conflicts"):
+        parts["a"].handle(Abort(a.round_id, "something else"), 2.3, "base")
