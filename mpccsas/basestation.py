@@ -84,10 +84,6 @@ class BaseStationMachine:
         return None if self._round is None else self._round.announce
 
     @property
-    def started_at(self) -> float | None:
-        return None if self._round is None else self._round.started
-
-    @property
     def next_round_id(self) -> int:
         return self._next_round
 
@@ -147,11 +143,11 @@ class BaseStationMachine:
             raise error(f"the base station does not accept {kind_of(message).value}")
         if r is None or message.round_id != r.announce.round_id:
             raise error("aggregate for a round that is not the current one")
+        if message.sender in r.sums:
+            if np.array_equal(r.sums[message.sender], message.vector.array()):
+                return []  # a repeat, harmless in any phase
+            raise error("second, different aggregate from the same sender")
         if r.phase is not Phase.COLLECTING:
-            if r.sums.get(message.sender) is not None and np.array_equal(
-                r.sums[message.sender], message.vector.array()
-            ):
-                return []
             raise error("aggregate after the round ended")
         a = r.announce
         if message.sender not in a.contributors:
@@ -159,12 +155,7 @@ class BaseStationMachine:
         vec = message.vector
         if vec.dtype != a.dtype or len(vec) != a.grid_m:
             raise error(f"aggregate is {vec.dtype}[{len(vec)}], round needs {a.dtype}[{a.grid_m}]")
-        arr = vec.array()
-        if message.sender in r.sums:
-            if np.array_equal(r.sums[message.sender], arr):
-                return []
-            raise error("second, different aggregate from the same sender")
-        r.sums[message.sender] = arr
+        r.sums[message.sender] = vec.array()
         if len(r.sums) < len(a.contributors):
             return []
         return self._decide(r)

@@ -255,10 +255,3 @@ KIND_OF: dict[type, Kind] = {
 
 def kind_of(message: Message) -> Kind:
     return KIND_OF[type(message)]
-
-
-def sender_of(message: Message, base: str) -> str:
-    """Who must have signed ``message`` (``base`` for the base station's messages)."""
-    if isinstance(message, (Share, Aggregate)):
-        return message.sender
-    return base

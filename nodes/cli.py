@@ -14,7 +14,7 @@ from collections.abc import Sequence
 
 from mpccsas.errors import ConfigError
 
-from .lifecycle import CannotConnectError
+from .lifecycle import CannotConnectError, ExitCode
 
 # subcommand -> (module under nodes/, one-line help); modules expose add_arguments and run
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -30,7 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "keys": ("keys_cmd", "provision key files for a fleet (CA, base, dummy, vehicles) into a folder"),
 }
 
-EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_UNREACHABLE, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+EXIT_INTERRUPTED = 130  # the shell's convention for SIGINT; the others are lifecycle.ExitCode
 
 
 def build_parser(argv: Sequence[str]) -> tuple[argparse.ArgumentParser, object | None]:
@@ -64,10 +64,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         code: int = module.run(args)  # type: ignore[attr-defined]
     except ConfigError as exc:
         print(f"mpccsas {args.command}: configuration error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+        return ExitCode.USAGE
     except CannotConnectError as exc:
         print(f"mpccsas {args.command}: {exc}", file=sys.stderr)
-        return EXIT_UNREACHABLE
+        return ExitCode.CANNOT_CONNECT
     except KeyboardInterrupt:
         return EXIT_INTERRUPTED
     return code

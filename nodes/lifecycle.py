@@ -154,11 +154,6 @@ def wait_for_stop() -> NoReturn:
         reader.recv(64)
 
 
-def stop_requested() -> bool:
-    """Whether a stop signal has been received since :func:`install_signal_handlers`."""
-    return _stopping
-
-
 def ready(name: str, /, **info: Any) -> dict[str, Any]:
     """Print the readiness line ``READY {"node": name, "pid": ..., **info}`` and flush stdout.
 
@@ -239,17 +234,6 @@ def open_session(config: zenoh.Config) -> zenoh.Session:
         raise CannotConnectError(f"cannot open the zenoh session: {zenoh_reason(exc)}") from exc
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, previous)
-
-
-def exit_code_for(exc: BaseException) -> ExitCode:
-    """The exit code a node uses when ``exc`` ends it (see the table in the module docstring)."""
-    if isinstance(exc, ConfigError):
-        return ExitCode.USAGE
-    if isinstance(exc, CannotConnectError):
-        return ExitCode.CANNOT_CONNECT
-    if isinstance(exc, Terminated):
-        return ExitCode.OK
-    return ExitCode.FAILURE
 
 
 def run_node(body: Callable[[], int], *, log: logging.Logger) -> int:

@@ -69,7 +69,6 @@ class Observer:
         self.sniff = sniff
         self.last_announced = -1
         self.rounds: dict[int, RoundView] = {}
-        self.advice_by_vehicle: dict[str, dict[str, Any]] = {}
         self.rejected: defaultdict[str, int] = defaultdict(int)
         if sniff:
             rt.subscribe(f"{topics.zone_root(rt.zone)}/**", "zone")
@@ -141,4 +140,3 @@ class Observer:
                     v.bytes["shares"] += int(body.get("share_bytes", 0))
                     v.messages["shares"] += int(body.get("share_count", 0))
                 v.advice[sender] = body
-                self.advice_by_vehicle[sender] = body
