@@ -2,7 +2,7 @@
 
 Nothing here takes a shortcut formula: every advised speed comes out of a full round (announce,
 sealed shares, signed aggregates, result) between :class:`VehicleMachine` instances and a
-:class:`BaseStationMachine`. The results are plain data; nodes/paper.py writes them and draws
+:class:`BaseStationMachine`. The results are plain data; nodes/launch/paper.py writes them and draws
 the figures.
 
 Local estimated error (the paper's Fig. 3/4 upper plots): what an out-neighbour would infer

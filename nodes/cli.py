@@ -13,21 +13,20 @@ import sys
 from collections.abc import Sequence
 
 from mpccsas.errors import ConfigError
-
-from .lifecycle import CannotConnectError, ExitCode
+from nodes.net.lifecycle import CannotConnectError, ExitCode
 
 # subcommand -> (module under nodes/, one-line help); modules expose add_arguments and run
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("demo", "closed-loop SUMO highway demo (the main job)"),
-    "paper": ("paper", "reproduce the paper's three cases: paper.json and figures"),
-    "bench": ("bench", "benchmarks: bench.json"),
-    "fleet": ("fleet", "launch a static fleet (base, dummy, vehicles) against a router"),
-    "router": ("router", "run an embedded zenoh router"),
-    "base": ("base", "run a base-station node"),
-    "vehicle": ("vehicle", "run a vehicle node"),
-    "dummy": ("dummy", "run the dummy-vehicle node"),
-    "bridge": ("bridge", "run the SUMO bridge node"),
-    "keys": ("keys_cmd", "provision key files for a fleet (CA, base, dummy, vehicles) into a folder"),
+    "demo": ("launch.demo", "closed-loop SUMO highway demo (the main job)"),
+    "paper": ("launch.paper", "reproduce the paper's three cases: paper.json and figures"),
+    "bench": ("bench.suite", "benchmarks: bench.json"),
+    "fleet": ("launch.fleet", "launch a static fleet (base, dummy, vehicles) against a router"),
+    "router": ("net.router", "run an embedded zenoh router"),
+    "base": ("roles.base", "run a base-station node"),
+    "vehicle": ("roles.vehicle", "run a vehicle node"),
+    "dummy": ("roles.dummy", "run the dummy-vehicle node"),
+    "bridge": ("sumo.bridge", "run the SUMO bridge node"),
+    "keys": ("launch.keys_cmd", "provision key files for a fleet (CA, base, dummy, vehicles) into a folder"),
 }
 
 EXIT_INTERRUPTED = 130  # the shell's convention for SIGINT; the others are lifecycle.ExitCode

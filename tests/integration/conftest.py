@@ -39,7 +39,7 @@ def procs() -> Iterator[ProcSet]:
 
 
 def start_router(procs: ProcSet, *extra: str) -> Router:
-    """Start ``python -m nodes.router`` on a free loopback port and wait for its ready line.
+    """Start ``python -m nodes.net.router`` on a free loopback port and wait for its ready line.
 
     Retries on a fresh port if the one picked was taken meanwhile (the router exits with 3).
 
@@ -49,7 +49,7 @@ def start_router(procs: ProcSet, *extra: str) -> Router:
     last: ProcError | None = None
     for attempt in range(ROUTER_START_ATTEMPTS):
         endpoint = f"tcp/127.0.0.1:{free_port()}"
-        proc = procs.spawn(python_argv("nodes.router", "--listen", endpoint, *extra), f"router-{attempt}")
+        proc = procs.spawn(python_argv("nodes.net.router", "--listen", endpoint, *extra), f"router-{attempt}")
         try:
             return Router(endpoint, proc, proc.wait_ready(ROUTER_READY_TIMEOUT_S))
         except ProcError as exc:

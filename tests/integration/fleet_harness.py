@@ -3,9 +3,9 @@
 The test process never opens a zenoh session (it could hang at exit, and a fork after opening
 one hangs the child). Everything that speaks zenoh runs here, as a child:
 
-- ``python -m tests.integration.fleet_harness drive ...`` starts a :class:`nodes.fleet.Fleet`
+- ``python -m tests.integration.fleet_harness drive ...`` starts a :class:`nodes.launch.fleet.Fleet`
   (base station, dummy, one process per vehicle) against a router, observes it with
-  :class:`nodes.observer.Observer`, runs a scenario (kill a vehicle, add one, or run the
+  :class:`nodes.roles.observer.Observer`, runs a scenario (kill a vehicle, add one, or run the
   injector below) and stops the fleet in a ``finally``. It prints one ``EVENT {json}`` line per
   thing the tests check: every child it spawned (so a test can check, and clean up, each process
   group), every finished round, the scenario's action, and how every child ended.
@@ -38,9 +38,9 @@ from mpccsas.optimum import grid_optimum
 from tests.integration.procs import EVENT_PREFIX, Proc, python_argv
 
 if TYPE_CHECKING:
-    from nodes.fleet import Fleet
-    from nodes.observer import Observer
-    from nodes.procs import Proc as NodeProc
+    from nodes.launch.fleet import Fleet
+    from nodes.launch.procs import Proc as NodeProc
+    from nodes.roles.observer import Observer
 
 MODULE = "tests.integration.fleet_harness"
 BASE_ID = "base"
@@ -169,12 +169,12 @@ def _emit(event: str, **fields: Any) -> None:
 
 
 def _drive(args: argparse.Namespace) -> int:
-    from nodes import fleet as fleet_mod
-    from nodes import lifecycle, zconfig
-    from nodes.observer import Observer
-    from nodes.procs import spawn
-    from nodes.runtime import NodeRuntime
-    from nodes.zone_config import load as load_zone
+    from nodes.launch import fleet as fleet_mod
+    from nodes.launch.procs import spawn
+    from nodes.net import lifecycle, zconfig
+    from nodes.net.runtime import NodeRuntime
+    from nodes.net.zone_config import load as load_zone
+    from nodes.roles.observer import Observer
 
     class ReportingFleet(fleet_mod.Fleet):
         """A Fleet that reports every child as it spawns it, so tests know every process group."""
@@ -252,7 +252,7 @@ class _Rounds:
         self.done: dict[int, dict[str, Any]] = {}
 
     def pump(self) -> None:
-        from nodes.fleet import ADVICE_GRACE_S
+        from nodes.launch.fleet import ADVICE_GRACE_S
 
         self.observer.poll(0.05)
         now = time.monotonic()
@@ -333,7 +333,7 @@ def _inject(args: argparse.Namespace) -> int:
     from mpccsas.auth import Identity, KeyDirectory, Keyring
     from mpccsas.errors import MpccsasError
     from mpccsas.messages import Abort, Aggregate, Announce, Kind, Result, Share, Vector
-    from nodes import lifecycle, reports, topics, zconfig
+    from nodes.net import lifecycle, reports, topics, zconfig
 
     zone, victim = args.zone, args.victim
     fake_ca = Identity.generate("fake-ca")
@@ -483,7 +483,7 @@ def _inject_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from nodes.lifecycle import run_node, setup_logging
+    from nodes.net.lifecycle import run_node, setup_logging
 
     args = list(sys.argv[1:] if argv is None else argv)
     commands = {"drive": (_drive_parser, _drive), "inject": (_inject_parser, _inject)}

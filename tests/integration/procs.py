@@ -1,6 +1,6 @@
 """Real processes for integration tests: spawn, wait for readiness, stop, and a probe client.
 
-Harness (nodes/procs.py, shared with the launcher; no zenoh in the test process):
+Harness (nodes/launch/procs.py, shared with the launcher; no zenoh in the test process):
 
 - :func:`spawn` starts a child in its own process group (``start_new_session=True``) with stdout
   and stderr on pipes, each drained by a reader thread, so a chatty child never blocks and the
@@ -14,7 +14,7 @@ Harness (nodes/procs.py, shared with the launcher; no zenoh in the test process)
 Probe (``python -m tests.integration.procs probe ...``): a minimal zenoh client the tests drive
 from outside, so the test process itself never opens a zenoh session (a session in the pytest
 process would risk the exit hang, and forking after opening one hangs the child). Each probe
-prints the readiness line of :mod:`nodes.lifecycle` and then one ``EVENT {json}`` line per thing
+prints the readiness line of :mod:`nodes.net.lifecycle` and then one ``EVENT {json}`` line per thing
 it observes.
 """
 
@@ -27,7 +27,7 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from nodes.procs import (  # re-exported: the harness lives in nodes/ (the launcher uses it too)
+from nodes.launch.procs import (  # re-exported: the harness lives in nodes/ (the launcher uses it too)
     EVENT_PREFIX,
     Proc,
     ProcError,
@@ -49,8 +49,8 @@ def _probe(args: argparse.Namespace) -> int:
     # Imported here so the test process, which imports this module, does not need a session.
     import zenoh
 
-    from nodes import zconfig
-    from nodes.lifecycle import install_signal_handlers, open_session, ready, wait_for_stop
+    from nodes.net import zconfig
+    from nodes.net.lifecycle import install_signal_handlers, open_session, ready, wait_for_stop
 
     options = zconfig.client_options(args.connect, connect_timeout_ms=args.connect_timeout_ms)
     config = zconfig.build_config(options)
@@ -109,7 +109,7 @@ def _probe_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``probe ...``: run the probe client (see :func:`_probe_parser`); returns the exit code."""
-    from nodes.lifecycle import run_node, setup_logging
+    from nodes.net.lifecycle import run_node, setup_logging
 
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] != "probe":

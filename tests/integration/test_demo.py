@@ -4,7 +4,7 @@ per car, the closed loop; checked only through the files the demo writes and /pr
 The scenario (written to the test's tmp dir): 1.8 km, two lanes, 40 s of demand from two
 passenger classes, 90 simulated seconds, the base station covering 500..1500 m; about fifteen
 cars, most of them opted-in and compliant. It is passenger cars only on purpose: a BEV's cost
-curve is all zeros and a truck's curve is flat above its top speed (nodes.demo.type_models caps
+curve is all zeros and a truck's curve is flat above its top speed (nodes.launch.demo.type_models caps
 it), so a round of only such vehicles has several grid optima; under the permuted group mask
 the base station then picks one of them at random, not the lowest one the grid oracle takes,
 and "advised == oracle" would not be the right check for such a round.
@@ -35,11 +35,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from nodes.demo import type_models
-from nodes.highway_config import HighwayConfig, load_highway_config
-from nodes.models import resolve_model
-from nodes.zone_config import ZoneConfig
-from nodes.zone_config import load as load_zone
+from nodes.launch.demo import type_models
+from nodes.net.zone_config import ZoneConfig
+from nodes.net.zone_config import load as load_zone
+from nodes.roles.models import resolve_model
+from nodes.sumo.highway_config import HighwayConfig, load_highway_config
 from tests.integration.procs import Proc, python_argv, spawn
 
 pytestmark = [pytest.mark.integration, pytest.mark.sumo]

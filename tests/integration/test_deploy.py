@@ -34,9 +34,11 @@ from typing import Any
 import pytest
 import zenoh
 
-from nodes import cli, keys_cmd, topics, zconfig
-from nodes import keys as keyfiles
-from nodes.zone_config import load as load_zone
+from nodes import cli
+from nodes.launch import keys_cmd
+from nodes.net import keys as keyfiles
+from nodes.net import topics, zconfig
+from nodes.net.zone_config import load as load_zone
 from tests.integration.conftest import Router, start_router
 from tests.integration.procs import Proc, ProcError, ProcSet, free_port, python_argv
 
@@ -174,7 +176,7 @@ def yaml_load(path: Path) -> Any:
 
 @pytest.fixture(scope="module")
 def compose() -> Compose:
-    assert "keys" in cli.COMMANDS, 'nodes/cli.py COMMANDS needs "keys": ("keys_cmd", ...) for the provision service'
+    assert "keys" in cli.COMMANDS, 'cli.COMMANDS needs "keys" for the provision service'
     dockerfile = parse_dockerfile(DOCKERFILE.read_text())
     data = yaml_load(COMPOSE)
     assert isinstance(data, dict) and isinstance(data.get("services"), dict), "no services in docker-compose.yml"
@@ -366,15 +368,15 @@ def test_compose_key_files_are_the_ones_provision_writes(compose: Compose, tmp_p
     # And the command really writes them: run it (into a temporary folder), twice.
     argv = ["--out", str(tmp_path / "keys"), *(x for p in provision.args.config for x in ("--config", str(p)))]
     run = {"capture_output": True, "text": True, "timeout": 60, "cwd": REPO}
-    first = subprocess.run(python_argv("nodes.keys_cmd", *argv), **run)
+    first = subprocess.run(python_argv("nodes.launch.keys_cmd", *argv), **run)
     assert first.returncode == 0, first.stderr
     for node_id, role in plan.items():
         assert keyfiles.load(tmp_path / "keys" / f"{node_id}.key").role == role
     before = {p.name: p.read_bytes() for p in (tmp_path / "keys").iterdir()}
-    again = subprocess.run(python_argv("nodes.keys_cmd", *argv), **run)
+    again = subprocess.run(python_argv("nodes.launch.keys_cmd", *argv), **run)
     assert again.returncode == 0, again.stderr
     assert {p.name: p.read_bytes() for p in (tmp_path / "keys").iterdir()} == before, "a re-run must keep the keys"
-    other = subprocess.run(python_argv("nodes.keys_cmd", *argv, "--node", "extra:observer"), **run)
+    other = subprocess.run(python_argv("nodes.launch.keys_cmd", *argv, "--node", "extra:observer"), **run)
     assert other.returncode == 2 and "--force" in other.stderr
 
 
@@ -485,7 +487,7 @@ def test_two_meshed_routers_route_between_their_clients(procs: ProcSet) -> None:
     endpoint_a = f"tcp/127.0.0.1:{port_a}"
     router_b = start_router(procs, "--zenoh-config", str(ROUTER_PLAIN), "--connect", endpoint_a)
     router_a = procs.spawn(
-        python_argv("nodes.router", "--zenoh-config", str(ROUTER_PLAIN), "--listen", endpoint_a), "a"
+        python_argv("nodes.net.router", "--zenoh-config", str(ROUTER_PLAIN), "--listen", endpoint_a), "a"
     )
     router_a.wait_ready(READY_S)
     # Wait for the mesh link: a token held on router-b becomes visible on router-a. (A client
@@ -546,7 +548,7 @@ def start_tls_router(procs: ProcSet, config: Path, certs: Path) -> Router:
     for attempt in range(3):
         endpoint = f"tls/127.0.0.1:{free_port()}"
         argv = python_argv(
-            "nodes.router", "--zenoh-config", str(config), "--listen", endpoint, *tls_flags(certs, router=True)
+            "nodes.net.router", "--zenoh-config", str(config), "--listen", endpoint, *tls_flags(certs, router=True)
         )
         proc = procs.spawn(argv, f"tls-router-{attempt}")
         try:
@@ -764,7 +766,7 @@ def test_router_and_client_on_two_hosts(procs: ProcSet, netns_pair: NetnsPair) -
     The client namespace has no route anywhere else, so it can only be through that link."""
     endpoint = f"tcp/{netns_pair.router_ip}:7447"
     router = procs.spawn(
-        netns_pair.exec(netns_pair.router_ns, python_argv("nodes.router", "--zenoh-config", str(ROUTER_PLAIN),
+        netns_pair.exec(netns_pair.router_ns, python_argv("nodes.net.router", "--zenoh-config", str(ROUTER_PLAIN),
                                                           "--listen", endpoint)),
         "ns-router",
     )  # fmt: skip

@@ -2,7 +2,7 @@
 
 Two ways in: the ``mpccsas fleet`` command line (``python -m nodes.cli fleet``, the console
 script's ``main``), and a driver child (``tests/integration/fleet_harness.py``) that runs
-:class:`nodes.fleet.Fleet` and :class:`nodes.observer.Observer` with a scenario: kill a vehicle,
+:class:`nodes.launch.fleet.Fleet` and :class:`nodes.roles.observer.Observer` with a scenario: kill a vehicle,
 add one, or let a hostile client loose on the nodes' keys. The test process never opens a zenoh
 session; it reads what the children print and write (fleet.json, node logs, ``EVENT`` lines)
 and scans /proc to check that nothing is left behind.
@@ -21,7 +21,7 @@ import pytest
 
 from mpccsas.experiments import small_case
 from mpccsas.grid import SpeedGrid
-from nodes.zone_config import load as load_zone
+from nodes.net.zone_config import load as load_zone
 from tests.integration import fleet_harness as harness
 from tests.integration.conftest import Router
 from tests.integration.procs import Proc, ProcSet, free_port, python_argv

@@ -88,11 +88,11 @@ def test_router_stops_cleanly_on_sigterm_with_a_client_attached(procs: ProcSet) 
 
 @pytest.mark.timeout(30)
 def test_router_exit_codes_for_bad_endpoint_and_taken_port(procs: ProcSet, router: Router) -> None:
-    bad = procs.spawn(python_argv("nodes.router", "--listen", "tcp/127.0.0.1:99999"), "bad")
+    bad = procs.spawn(python_argv("nodes.net.router", "--listen", "tcp/127.0.0.1:99999"), "bad")
     assert bad.wait(READY_S) == 2
     assert "port must be in 0..65535" in bad.stderr_tail()
 
-    taken = procs.spawn(python_argv("nodes.router", "--listen", router.endpoint), "taken")
+    taken = procs.spawn(python_argv("nodes.net.router", "--listen", router.endpoint), "taken")
     assert taken.wait(READY_S) == 3
     assert "Address already in use" in taken.stderr_tail()
 

@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 
 from mpccsas.v2v import v2v_graph, zone_members
-from nodes import emission_tables
-from nodes.emission_tables import SpeedRange, co2_curve, steady_speed_curve
-from nodes.highway_config import DEFAULT_VEHICLE_TYPES, RoadConfig, ScenarioConfig
-from nodes.sumo_env import SumoError, prepare_environment
-from nodes.sumo_scenario import ScenarioFiles, build_scenario, sumo_command
-from nodes.sumo_sim import HighwaySim
+from nodes.sumo import emission_tables
+from nodes.sumo.emission_tables import SpeedRange, co2_curve, steady_speed_curve
+from nodes.sumo.env import SumoError, prepare_environment
+from nodes.sumo.highway_config import DEFAULT_VEHICLE_TYPES, RoadConfig, ScenarioConfig
+from nodes.sumo.scenario import ScenarioFiles, build_scenario, sumo_command
+from nodes.sumo.sim import HighwaySim
 
 pytestmark = pytest.mark.sumo
 
@@ -81,7 +81,7 @@ def test_cars_depart_arrive_and_emit(scenario: ScenarioFiles) -> None:
     assert summary.total.completed == summary.total.vehicles == len(records)
     for r in records:
         assert r.travel_time_s is not None and 20.0 < r.travel_time_s < 80.0
-        # The odometer stops one step before the end of the road (see nodes.sumo_sim).
+        # The odometer stops one step before the end of the road (see nodes.sumo.sim).
         assert 900.0 < r.distance_m <= 1000.0
         if r.type_id in ICE:
             assert r.co2_g > 0.0

@@ -2,7 +2,7 @@
 
 ``tests.integration.procs`` has the plain probe; this one exists for the deployment tests, which
 need a client built from a JSON5 config file (TLS, ACL identities) exactly as a node builds it,
-through :mod:`nodes.zconfig`. Run as ``python -m tests.integration.zprobe ACTION ...``:
+through :mod:`nodes.net.zconfig`. Run as ``python -m tests.integration.zprobe ACTION ...``:
 
 - ``sub KEY [KEY ...] [--token T]``: subscribe to every KEY (one subscriber each: samples of
   different subscribers may be printed out of order; use one wildcard KEY where order matters),
@@ -28,8 +28,8 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-from nodes import zconfig
-from nodes.procs import EVENT_PREFIX
+from nodes.launch.procs import EVENT_PREFIX
+from nodes.net import zconfig
 
 
 def _emit(event: str, **fields: Any) -> None:
@@ -40,7 +40,7 @@ def _emit(event: str, **fields: Any) -> None:
 def _run(args: argparse.Namespace) -> int:
     import zenoh  # not imported by the test process, which only reads this module's output
 
-    from nodes.lifecycle import install_signal_handlers, open_session, ready
+    from nodes.net.lifecycle import install_signal_handlers, open_session, ready
 
     config = zconfig.build_config(zconfig.options_from_args(args, mode="client"))
     install_signal_handlers()
@@ -96,7 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from nodes.lifecycle import run_node, setup_logging
+    from nodes.net.lifecycle import run_node, setup_logging
 
     args = build_parser().parse_args(argv)
     log = setup_logging("INFO", node=f"zprobe-{args.action}")

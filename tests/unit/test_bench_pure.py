@@ -8,9 +8,11 @@ from collections import Counter
 import pytest
 
 from mpccsas.errors import ConfigError
-from nodes import bench_fleet, bench_micro, bench_report
-from nodes.runtime import EXPRESS_ENV, express_from_env
-from nodes.zone_config import parse
+from nodes.bench import fleet as bench_fleet
+from nodes.bench import micro as bench_micro
+from nodes.bench import report as bench_report
+from nodes.net.runtime import EXPRESS_ENV, express_from_env
+from nodes.net.zone_config import parse
 
 
 @pytest.mark.parametrize(("raw", "expected"), [(None, True), ("1", True), ("on", True), ("0", False), ("False", False)])

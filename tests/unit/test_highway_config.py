@@ -1,4 +1,4 @@
-"""The highway demo's config (nodes.highway_config): file, defaults and every rule's error."""
+"""The highway demo's config (nodes.sumo.highway_config): file, defaults and every rule's error."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from typing import Any
 import pytest
 
 from mpccsas.errors import ConfigError
-from nodes.highway_config import (
+from nodes.sumo.highway_config import (
     HighwayConfig,
     ScenarioConfig,
     VehicleTypeConfig,

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import pytest
 
-from nodes.emission_tables import SpeedRange, cap_speed, parse_emissions_map, rate_per_km
-from nodes.highway_config import ScenarioConfig, VehicleTypeConfig
-from nodes.sumo_env import SumoError
-from nodes.sumo_scenario import HIGHWAY_EDGE, routes_xml, scenario_digest
-from nodes.sumo_sim_summary import TripRecord, summarise
+from nodes.sumo.emission_tables import SpeedRange, cap_speed, parse_emissions_map, rate_per_km
+from nodes.sumo.env import SumoError
+from nodes.sumo.highway_config import ScenarioConfig, VehicleTypeConfig
+from nodes.sumo.scenario import HIGHWAY_EDGE, routes_xml, scenario_digest
+from nodes.sumo.summary import TripRecord, summarise
 
 MAP = """\
 20;0;0;CO;1.5

@@ -16,7 +16,7 @@ class TripRecord:
     """One car: who it is, whether it took part, and what it emitted over how far.
 
     ``arrive_s`` is None while the car is still on the road. ``co2_g`` and ``distance_m`` cover
-    the same steps (see nodes.sumo_sim), so their ratio is the car's g/km.
+    the same steps (see nodes.sumo.sim), so their ratio is the car's g/km.
     """
 
     vehicle_id: str

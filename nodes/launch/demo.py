@@ -21,18 +21,16 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from mpccsas.emissions import CostModel
 from mpccsas.errors import ConfigError, MpccsasError
-
-from . import lifecycle, reports, topics, zconfig
-from .demo_report import build_report, draw_plots
-from .fleet import BASE_ID, DUMMY_ID, Fleet
-from .highway_config import HighwayConfig, load_highway_config
-from .models import resolve_model
-from .observer import Observer
-from .output import console, write_json
-from .procs import Proc, spawn
-from .router import embedded_router
-from .runtime import NodeRuntime
-from .zone_config import load as load_zone
+from nodes.launch.demo_report import build_report, draw_plots
+from nodes.launch.fleet import BASE_ID, DUMMY_ID, Fleet
+from nodes.launch.procs import Proc, embedded_router, spawn
+from nodes.net import lifecycle, reports, topics, zconfig
+from nodes.net.output import console, write_json
+from nodes.net.runtime import NodeRuntime
+from nodes.net.zone_config import load as load_zone
+from nodes.roles.models import resolve_model
+from nodes.roles.observer import Observer
+from nodes.sumo.highway_config import HighwayConfig, load_highway_config
 
 DEFAULT_DURATION_S = 300.0
 BRIDGE_ID = "bridge"

@@ -14,8 +14,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from mpccsas.experiments import paper
-
-from .output import console, write_json
+from nodes.net.output import console, write_json
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -18,11 +18,10 @@ from mpccsas.events import Advice, Output, Rejected, RoundFailed
 from mpccsas.messages import MESSAGE_TYPES, Announce, Message, Share
 from mpccsas.sharing import bytes_source
 from mpccsas.vehicle import ParticipantMachine, VehicleMachine
-
-from . import lifecycle, reports, topics, zconfig
-from .keys import load
-from .models import resolve_model
-from .runtime import Item, NodeRuntime, run_loop
+from nodes.net import lifecycle, reports, topics, zconfig
+from nodes.net.keys import load
+from nodes.net.runtime import Item, NodeRuntime, run_loop
+from nodes.roles.models import resolve_model
 
 MAX_WAIT_S = 1.0
 """Longest the loop blocks without a message; a stop signal delivered to one of zenoh's

@@ -17,7 +17,7 @@ Procedure, for each N:
 4. stop the responders (SIGTERM, then SIGKILL) and wait for their tokens to go, so the next N
    starts from a clean router.
 
-Without ``--connect`` it starts its own router (``python -m nodes.router``) on a free loopback
+Without ``--connect`` it starts its own router (``python -m nodes.net.router``) on a free loopback
 port. Prints one JSON document on stdout (and writes it to ``--out``). Keys: ``bench``,
 ``config`` (n values, reps, warmup, recv, express, router), ``host``, ``results`` (one object
 per N: ``n``, ``rounds``, ``lost_rounds``, ``p50_ms``, ``p99_ms``, ``mean_ms``, ``min_ms``,
@@ -31,7 +31,7 @@ Receive paths (``--recv``), because zenoh's ``Handler.recv()`` has no timeout:
 - ``fifo``: a Rust ``FifoChannel`` and a blocking ``recv()``, with the round deadline enforced by
   ``SIGALRM`` (``recv()`` checks for signals, so the alarm's exception interrupts it).
 
-Also ``python -m nodes.bench_fanout responder --connect EP --index I``: one responder (internal).
+Also ``python -m nodes.bench.fanout responder --connect EP --index I``: one responder (internal).
 """
 
 from __future__ import annotations
@@ -58,8 +58,9 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from nodes import zconfig
-from nodes.lifecycle import (
+from nodes.launch.procs import embedded_router
+from nodes.net import zconfig
+from nodes.net.lifecycle import (
     LOG_LEVELS,
     ExitCode,
     install_signal_handlers,
@@ -68,7 +69,6 @@ from nodes.lifecycle import (
     run_node,
     setup_logging,
 )
-from nodes.router import embedded_router
 
 NODE = "bench-fanout"
 PING_KEY = "bench/ping"
@@ -193,14 +193,14 @@ def _undeclare(entity: Any) -> None:
 
 
 def _responder_argv(endpoint: str, index: int, express: bool) -> list[str]:
-    argv = [sys.executable, "-m", "nodes.bench_fanout", "responder"]
+    argv = [sys.executable, "-m", "nodes.bench.fanout", "responder"]
     argv += ["--connect", endpoint, "--index", str(index), "--parent-pid", str(os.getpid())]
     return argv + (["--express"] if express else [])
 
 
 def _child_env() -> dict[str, str]:
     env = dict(os.environ)
-    root = str(Path(__file__).resolve().parents[1])
+    root = str(Path(__file__).resolve().parents[2])
     env["PYTHONPATH"] = os.pathsep.join([root, *filter(None, [env.get("PYTHONPATH")])])
     return env
 
@@ -518,7 +518,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _responder_main(argv: Sequence[str]) -> int:
-    parser = argparse.ArgumentParser(prog="python -m nodes.bench_fanout responder")
+    parser = argparse.ArgumentParser(prog="python -m nodes.bench.fanout responder")
     parser.add_argument("--connect", action="append", required=True, metavar="ENDPOINT")
     parser.add_argument("--index", type=int, required=True)
     parser.add_argument("--parent-pid", type=int)
@@ -529,7 +529,7 @@ def _responder_main(argv: Sequence[str]) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m nodes.bench_fanout [options]`` (or ``responder ...``); return the exit code."""
+    """``python -m nodes.bench.fanout [options]`` (or ``responder ...``); return the exit code."""
     args = list(sys.argv[1:] if argv is None else argv)
     if args[:1] == ["responder"]:
         return _responder_main(args[1:])

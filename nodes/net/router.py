@@ -9,24 +9,20 @@ It declares nothing itself (no subscriber, queryable or token), so it has no cal
 keep the process alive at exit.
 
 Used as ``mpccsas router --listen EP`` (the CLI calls :func:`add_arguments` and :func:`run`) or
-``python -m nodes.router``. Exit codes: see :mod:`nodes.lifecycle`.
+``python -m nodes.net.router``. Exit codes: see :mod:`nodes.net.lifecycle`.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import sys
-from collections.abc import Iterator, Sequence
-from pathlib import Path
+from collections.abc import Sequence
 from typing import NoReturn
 
-from mpccsas.errors import MpccsasError
-from nodes import zconfig
-from nodes.lifecycle import (
+from nodes.net import zconfig
+from nodes.net.lifecycle import (
     LOG_LEVELS,
-    ExitCode,
     install_signal_handlers,
     open_session,
     ready,
@@ -34,44 +30,8 @@ from nodes.lifecycle import (
     setup_logging,
     wait_for_stop,
 )
-from nodes.procs import Proc, ProcError, free_port, spawn
 
 NODE = "router"
-EMBEDDED_ATTEMPTS = 3
-EMBEDDED_READY_S = 30.0
-
-
-class RouterStartError(MpccsasError):
-    """An embedded router did not become ready."""
-
-
-@contextlib.contextmanager
-def embedded_router(log_dir: Path, *, name: str = "router") -> Iterator[tuple[str, Proc]]:
-    """Run a router as a child on a free port of 127.0.0.1; yield ``(endpoint, proc)``; stop it.
-
-    The one way the demo and the benchmarks start their own router. A port found free can be
-    taken before the router binds it, so a router that exits with "cannot listen" is retried on
-    a fresh port. Raises RouterStartError if no attempt becomes ready.
-    """
-    for attempt in range(EMBEDDED_ATTEMPTS):
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
-        argv = [sys.executable, "-m", "nodes.cli", "router", "--listen", endpoint, "--log-level", "WARNING"]
-        proc = spawn(argv, f"{name}-{attempt}", stderr_path=log_dir / f"{name}.log")
-        try:
-            proc.wait_ready(EMBEDDED_READY_S)
-        except ProcError as exc:
-            if proc.stop() == ExitCode.CANNOT_CONNECT:
-                continue
-            raise RouterStartError(f"the router did not start: {exc}") from exc
-        except BaseException:
-            proc.stop()
-            raise
-        try:
-            yield endpoint, proc
-        finally:
-            proc.stop()
-        return
-    raise RouterStartError(f"no free port for the router after {EMBEDDED_ATTEMPTS} attempts")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

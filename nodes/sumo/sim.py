@@ -29,9 +29,9 @@ import libsumo
 import numpy as np
 import numpy.typing as npt
 
-from nodes.sumo_env import SumoError, prepare_environment
-from nodes.sumo_scenario import ScenarioFiles, sumo_command
-from nodes.sumo_sim_summary import GroupSummary, SimSummary, TripRecord, summarise
+from nodes.sumo.env import SumoError, prepare_environment
+from nodes.sumo.scenario import ScenarioFiles, sumo_command
+from nodes.sumo.summary import GroupSummary, SimSummary, TripRecord, summarise
 
 __all__ = ["GroupSummary", "HighwaySim", "SimSummary", "StepState", "TripRecord"]
 

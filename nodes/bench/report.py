@@ -7,9 +7,9 @@ from typing import Any
 
 from rich.table import Table
 
-from . import bench_fleet
-from .output import console
-from .runtime import EXPRESS_ENV
+from nodes.bench import fleet as bench_fleet
+from nodes.net.output import console
+from nodes.net.runtime import EXPRESS_ENV
 
 TARGET_RATIO = 2.0
 TARGET_CASE1_MS = 3.0

@@ -19,16 +19,15 @@ from typing import Any
 from mpccsas.emissions import CostModel
 from mpccsas.errors import ConfigError
 from mpccsas.optimum import grid_optimum
-
-from . import keys as keyfiles
-from . import lifecycle, zconfig
-from .models import resolve_model
-from .observer import Observer, RoundView
-from .output import console, write_json
-from .procs import Proc, spawn
-from .runtime import NodeRuntime
-from .zone_config import ZoneConfig
-from .zone_config import load as load_zone
+from nodes.launch.procs import Proc, spawn
+from nodes.net import keys as keyfiles
+from nodes.net import lifecycle, zconfig
+from nodes.net.output import console, write_json
+from nodes.net.runtime import NodeRuntime
+from nodes.net.zone_config import ZoneConfig
+from nodes.net.zone_config import load as load_zone
+from nodes.roles.models import resolve_model
+from nodes.roles.observer import Observer, RoundView
 
 BASE_ID = "base"
 DUMMY_ID = "dummy"

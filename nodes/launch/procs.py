@@ -21,9 +21,10 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import IO, Any
 
-from .lifecycle import READY_PREFIX, parse_ready
+from mpccsas.errors import MpccsasError
+from nodes.net.lifecycle import READY_PREFIX, ExitCode, parse_ready
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[2]
 _STDERR_TAIL_LINES = 400
 EVENT_PREFIX = "EVENT "
 """Prefix of machine-readable event lines a child may print after its READY line."""
@@ -338,3 +339,40 @@ class ProcSet:
 
 
 # --- probe: a tiny zenoh client the tests drive -------------------------------------------------
+
+
+EMBEDDED_ATTEMPTS = 3
+EMBEDDED_READY_S = 30.0
+
+
+class RouterStartError(MpccsasError):
+    """An embedded router did not become ready."""
+
+
+@contextlib.contextmanager
+def embedded_router(log_dir: Path, *, name: str = "router") -> Iterator[tuple[str, Proc]]:
+    """Run a router as a child on a free port of 127.0.0.1; yield ``(endpoint, proc)``; stop it.
+
+    The one way the demo and the benchmarks start their own router. A port found free can be
+    taken before the router binds it, so a router that exits with "cannot listen" is retried on
+    a fresh port. Raises RouterStartError if no attempt becomes ready.
+    """
+    for attempt in range(EMBEDDED_ATTEMPTS):
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        argv = [sys.executable, "-m", "nodes.cli", "router", "--listen", endpoint, "--log-level", "WARNING"]
+        proc = spawn(argv, f"{name}-{attempt}", stderr_path=log_dir / f"{name}.log")
+        try:
+            proc.wait_ready(EMBEDDED_READY_S)
+        except ProcError as exc:
+            if proc.stop() == ExitCode.CANNOT_CONNECT:
+                continue
+            raise RouterStartError(f"the router did not start: {exc}") from exc
+        except BaseException:
+            proc.stop()
+            raise
+        try:
+            yield endpoint, proc
+        finally:
+            proc.stop()
+        return
+    raise RouterStartError(f"no free port for the router after {EMBEDDED_ATTEMPTS} attempts")

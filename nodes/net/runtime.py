@@ -21,9 +21,8 @@ from mpccsas import certs
 from mpccsas.auth import KeyDirectory, Keyring
 from mpccsas.errors import ConfigError, MpccsasError
 from mpccsas.messages import Abort, Aggregate, Announce, Message, Result, Share
-
-from . import topics
-from .keys import NodeKeys
+from nodes.net import topics
+from nodes.net.keys import NodeKeys
 
 MSGPACK = zenoh.Encoding("application/msgpack")
 CERT_FETCH_TIMEOUT_S = 2.0

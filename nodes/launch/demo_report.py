@@ -19,11 +19,10 @@ import numpy as np
 
 from mpccsas.emissions import CostModel
 from mpccsas.optimum import continuous_optimum, cost_accuracy, grid_optimum, total_cost
-
-from .fleet import Fleet
-from .highway_config import HighwayConfig
-from .observer import RoundView
-from .zone_config import ZoneConfig
+from nodes.launch.fleet import Fleet
+from nodes.net.zone_config import ZoneConfig
+from nodes.roles.observer import RoundView
+from nodes.sumo.highway_config import HighwayConfig
 
 
 def _pct(values: list[float], q: float) -> float:

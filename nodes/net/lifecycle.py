@@ -64,7 +64,7 @@ from typing import Any, NoReturn
 import zenoh
 
 from mpccsas.errors import ConfigError, MpccsasError
-from nodes.zconfig import zenoh_reason
+from nodes.net.zconfig import zenoh_reason
 
 READY_PREFIX = "READY "
 """Prefix of the single readiness line a node prints on stdout."""

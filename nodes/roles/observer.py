@@ -19,9 +19,8 @@ from typing import Any
 from mpccsas import codec
 from mpccsas.errors import MpccsasError
 from mpccsas.messages import Kind
-
-from . import reports, topics
-from .runtime import Item, NodeRuntime
+from nodes.net import reports, topics
+from nodes.net.runtime import Item, NodeRuntime
 
 BYTE_CLASS = {Kind.SHARE: "shares", Kind.AGGREGATE: "aggregates", Kind.ANNOUNCE: "control",
               Kind.RESULT: "control", Kind.ABORT: "control"}  # fmt: skip

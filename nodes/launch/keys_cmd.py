@@ -1,7 +1,7 @@
 """`mpccsas keys`: provision a fleet's key files into a folder, for nodes started by hand or
 by a container orchestrator (docker-compose's one-shot ``provision`` service).
 
-One fresh fleet CA signs a key file per node (nodes/keys.py: JSON, mode 0600); the CA's private
+One fresh fleet CA signs a key file per node (nodes/net/keys.py: JSON, mode 0600); the CA's private
 key is never written, so a provisioned set cannot be extended later: provision every node that
 will run, or re-provision all of them with ``--force``. The nodes are::
 
@@ -27,10 +27,9 @@ from pathlib import Path
 from mpccsas.certs import ROLES
 from mpccsas.errors import ConfigError
 from mpccsas.messages import valid_id
-
-from . import keys as keyfiles
-from .output import console, write_json
-from .zone_config import load as load_zone
+from nodes.net import keys as keyfiles
+from nodes.net.output import console, write_json
+from nodes.net.zone_config import load as load_zone
 
 MANIFEST = "manifest.json"
 
@@ -146,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m nodes.keys_cmd ...``: the same as ``mpccsas keys ...``."""
+    """``python -m nodes.launch.keys_cmd ...``: the same as ``mpccsas keys ...``."""
     parser = argparse.ArgumentParser(prog="mpccsas keys", description=__doc__.split("\n\n")[0])
     add_arguments(parser)
     args = parser.parse_args(argv)

@@ -1,15 +1,15 @@
 """The networked measurements of ``mpccsas bench``: a router of its own, the bare zenoh fan-out
 floor and the protocol round latency of a static fleet of real processes.
 
-- :func:`nodes.router.embedded_router` starts ``python -m nodes.cli router`` on a free loopback port (a new
+- :func:`nodes.launch.procs.embedded_router` starts ``python -m nodes.cli router`` on a free loopback port (a new
   port if the one picked was taken meanwhile) and stops it on exit, however the block ends.
-- :func:`measure_floor` runs :func:`nodes.bench_fanout.measure`: one put to N responder
+- :func:`measure_floor` runs :func:`nodes.bench.fanout.measure`: one put to N responder
   processes, N replies back (its responders share our process group and die with us).
 - :func:`measure_rounds` writes a zone TOML for N Table I vehicles on a ring, starts the base
-  station, the dummy and N vehicle processes with :class:`nodes.fleet.Fleet`, observes rounds
-  with :class:`nodes.observer.Observer` and stops every process in a ``finally``.
+  station, the dummy and N vehicle processes with :class:`nodes.launch.fleet.Fleet`, observes rounds
+  with :class:`nodes.roles.observer.Observer` and stops every process in a ``finally``.
 
-A round's latency is :meth:`nodes.fleet.Fleet.record`'s: from the base station's announce put
+A round's latency is :meth:`nodes.launch.fleet.Fleet.record`'s: from the base station's announce put
 until the last member received the result (both wall clocks of this host). ``decide_ms`` stops
 at the base station's decision instead.
 """
@@ -25,15 +25,15 @@ from typing import Any
 import numpy as np
 
 from mpccsas.experiments import PAPER_TYPES
-
-from . import bench_fanout, zconfig
-from .bench_fanout import BenchError
-from .fleet import BASE_ID, Fleet, collect
-from .lifecycle import open_session
-from .observer import Observer, RoundView
-from .procs import ProcError
-from .runtime import EXPRESS_ENV, NodeRuntime
-from .zone_config import load as load_zone
+from nodes.bench import fanout as bench_fanout
+from nodes.bench.fanout import BenchError
+from nodes.launch.fleet import BASE_ID, Fleet, collect
+from nodes.launch.procs import ProcError
+from nodes.net import zconfig
+from nodes.net.lifecycle import open_session
+from nodes.net.runtime import EXPRESS_ENV, NodeRuntime
+from nodes.net.zone_config import load as load_zone
+from nodes.roles.observer import Observer, RoundView
 
 ROUND_TIMEOUT_S = 5.0
 """The zone's round deadline: generous, a round that needs it is an outlier anyway."""

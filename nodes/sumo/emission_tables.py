@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from nodes.sumo_env import SumoError, run_tool, sumo_version
+from nodes.sumo.env import SumoError, run_tool, sumo_version
 
 #: Pollutants emissionsMap writes, and the factor from (rate / speed) to the unit we return.
 POLLUTANT_UNITS: dict[str, tuple[str, float]] = {

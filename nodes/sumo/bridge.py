@@ -26,15 +26,14 @@ import numpy as np
 
 from mpccsas.errors import ConfigError, MpccsasError
 from mpccsas.v2v import v2v_graph, zone_members
-
-from . import lifecycle, reports, topics, zconfig
-from .highway_config import HighwayConfig, load_highway_config
-from .keys import load
-from .output import write_json
-from .runtime import Item, NodeRuntime
-from .sumo_scenario import build_scenario
-from .sumo_sim import HighwaySim, StepState
-from .zone_config import load as load_zone
+from nodes.net import lifecycle, reports, topics, zconfig
+from nodes.net.keys import load
+from nodes.net.output import write_json
+from nodes.net.runtime import Item, NodeRuntime
+from nodes.net.zone_config import load as load_zone
+from nodes.sumo.highway_config import HighwayConfig, load_highway_config
+from nodes.sumo.scenario import build_scenario
+from nodes.sumo.sim import HighwaySim, StepState
 
 ROUND_WAIT_S = 6.0
 """Longest a lockstep step waits for its round (check-in + timeout + a re-run)."""

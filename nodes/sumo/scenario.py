@@ -1,6 +1,6 @@
 """SUMO scenario files for the highway demo, and the one place that builds the SUMO command.
 
-:func:`build_scenario` turns a :class:`~nodes.highway_config.ScenarioConfig` into a network
+:func:`build_scenario` turns a :class:`~nodes.sumo.highway_config.ScenarioConfig` into a network
 (``netgenerate``), a routes file (one vType and one random flow per vehicle type) and a
 ``.sumocfg``, in a folder of a cache directory named by a digest of the config and the SUMO
 version: the same config reuses the same files, and a changed config can never pick up stale
@@ -22,8 +22,8 @@ import xml.etree.ElementTree as ET
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from nodes.highway_config import ScenarioConfig, VehicleTypeConfig
-from nodes.sumo_env import binary, run_tool, sumo_version
+from nodes.sumo.env import binary, run_tool, sumo_version
+from nodes.sumo.highway_config import ScenarioConfig, VehicleTypeConfig
 
 #: The edge every vehicle drives, from x=0 to x=road length.
 HIGHWAY_EDGE = "A0B0"
@@ -67,7 +67,7 @@ def build_scenario(config: ScenarioConfig, cache_dir: Path) -> ScenarioFiles:
 
     Building happens in a temporary sibling folder that is renamed into place, so a reader never
     sees half-written files and two processes building the same scenario at once both succeed.
-    Raises :class:`~nodes.sumo_env.SumoError` if netgenerate fails.
+    Raises :class:`~nodes.sumo.env.SumoError` if netgenerate fails.
     """
     cache_dir.mkdir(parents=True, exist_ok=True)
     final = cache_dir / f"highway-{scenario_digest(config)}"

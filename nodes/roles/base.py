@@ -21,12 +21,11 @@ from mpccsas.errors import ConfigError, MpccsasError
 from mpccsas.events import Decided, Output, RoundFailed
 from mpccsas.graph import Digraph
 from mpccsas.messages import MESSAGE_TYPES, Announce, valid_id
-
-from . import lifecycle, reports, topics, zconfig
-from .keys import load
-from .runtime import Item, NodeRuntime, run_loop
-from .zone_config import GraphConfig, ZoneConfig
-from .zone_config import load as load_zone
+from nodes.net import lifecycle, reports, topics, zconfig
+from nodes.net.keys import load
+from nodes.net.runtime import Item, NodeRuntime, run_loop
+from nodes.net.zone_config import GraphConfig, ZoneConfig
+from nodes.net.zone_config import load as load_zone
 
 DEFAULT_DUMMY = "dummy"
 

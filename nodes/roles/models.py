@@ -17,7 +17,7 @@ def resolve_model(name: str) -> CostModel:
     """A cost model by name. Raises ConfigError naming the model on anything unknown."""
     if not name.startswith(SUMO_PREFIX):
         return get_model(name)
-    from .emission_tables import cap_speed, co2_curve, default_cache_dir
+    from nodes.sumo.emission_tables import cap_speed, co2_curve, default_cache_dir
 
     spec = name[len(SUMO_PREFIX) :]
     cls, _, cap = spec.partition("@")

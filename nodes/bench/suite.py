@@ -13,13 +13,13 @@ in-process sections run after the router is stopped.
 
 bench.json keys:
 
-- ``fanout_vs_round``: per N the ``floor`` (nodes.bench_fanout), the ``round`` (nodes.bench_fleet)
+- ``fanout_vs_round``: per N the ``floor`` (nodes.bench.fanout), the ``round`` (nodes.bench.fleet)
   and ``ratio_p50`` = round p50 / floor p50 (also ``ratio_p99``); ``target`` and ``holds``: is the
   round p50 within 2x the floor at every N, and within 3 ms for the paper's case 1 (N=6)?
 - ``express``: per N the round with publishers' express ``on`` and ``off`` (stats over all the
   rounds of that setting's fleets, and each fleet's figures), ``off_over_on_p50`` and which is
   ``faster``. The ``on`` (default) arm's first fleet is the round of ``fanout_vs_round``.
-- ``mpc_vs_dpcsas``, ``bytes``, ``crypto_codec``: see nodes.bench_micro. ``mpc_vs_dpcsas`` also
+- ``mpc_vs_dpcsas``, ``bytes``, ``crypto_codec``: see nodes.bench.micro. ``mpc_vs_dpcsas`` also
   gets ``dpcsas_network_estimate_s`` per N where the floor was measured: iterations x floor p50,
   since every DP-CSAS iteration needs at least one broadcast and gather.
 - ``host``: cpus, versions, load averages at start and end, timestamp. ``config``, ``wall_s``,
@@ -42,13 +42,14 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from mpccsas.errors import ConfigError, MpccsasError
-
-from . import bench_fleet, bench_micro, bench_report, lifecycle
-from .bench_fanout import BenchError
-from .output import console, write_json
-from .procs import ProcError
-from .router import RouterStartError, embedded_router
-from .runtime import express_from_env
+from nodes.bench import fleet as bench_fleet
+from nodes.bench import micro as bench_micro
+from nodes.bench import report as bench_report
+from nodes.bench.fanout import BenchError
+from nodes.launch.procs import ProcError, RouterStartError, embedded_router
+from nodes.net import lifecycle
+from nodes.net.output import console, write_json
+from nodes.net.runtime import express_from_env
 
 T = TypeVar("T")
 PERIOD_MIN_S = 0.2

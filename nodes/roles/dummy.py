@@ -8,9 +8,8 @@ from __future__ import annotations
 import argparse
 
 from mpccsas.vehicle import DummyMachine, ParticipantMachine
-
-from .runtime import NodeRuntime
-from .vehicle import add_common, serve
+from nodes.net.runtime import NodeRuntime
+from nodes.roles.vehicle import add_common, serve
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
