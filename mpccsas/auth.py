@@ -9,9 +9,11 @@ party, are sealed to the base station the same way (a verify per aggregate would
 station ~0.1 ms each, N of them per round); announces, results and aborts, broadcasts, are signed
 over their body bytes.
 
-A share's plaintext is prefixed with the round id, so a share replayed into another round fails
-to open. Nonces come from libsodium's CSPRNG; this is the one place the core does not take its
-randomness from the caller, because a crypto nonce must never be reproducible.
+Every sealed plaintext starts with a binding header (kind, zone, round, sender, recipient,
+announce digest) and every signature covers a kind-and-zone context first (binding.py), so a
+share reflected back at its sender, replayed into another round or zone, or re-used as another
+kind of message, fails. Nonces come from libsodium's CSPRNG; this is the one place the core does
+not take its randomness from the caller, because a crypto nonce must never be reproducible.
 """
 
 from __future__ import annotations
@@ -23,7 +25,8 @@ import nacl.exceptions
 import nacl.public
 import nacl.signing
 
-from . import codec
+from . import binding, codec
+from .binding import Binding
 from .errors import AuthError, CodecError
 from .messages import Aggregate, Kind, Message, Share, kind_of
 
@@ -103,10 +106,11 @@ class KeyDirectory:
 
 @dataclass(slots=True)
 class Keyring:
-    """Our identity plus the directory: seals, opens, signs and verifies."""
+    """Our identity plus the directory, in one zone: seals, opens, signs and verifies."""
 
     identity: Identity
     directory: KeyDirectory
+    zone: str
     _boxes: dict[str, nacl.public.Box] = field(default_factory=dict)
 
     def _box(self, peer: str) -> nacl.public.Box:
@@ -120,65 +124,95 @@ class Keyring:
     def forget(self, peer: str) -> None:
         self._boxes.pop(peer, None)
 
-    def seal(self, recipient: str, round_id: int, plaintext: bytes) -> bytes:
-        return bytes(self._box(recipient).encrypt(round_id.to_bytes(8, "little") + plaintext))
+    def seal(self, bound: Binding, plaintext: bytes) -> bytes:
+        """Seal ``plaintext`` to ``bound.recipient``, the binding header first."""
+        if bound.sender != self.identity.node_id or bound.zone != self.zone:
+            raise AuthError("we seal only as ourselves, in our zone")
+        return bytes(self._box(bound.recipient).encrypt(bound.encode() + plaintext))
 
-    def unseal(self, sender: str, round_id: int, sealed: bytes) -> bytes:
-        """Open a share sealed by ``sender`` for us in ``round_id``. Raises AuthError."""
+    def unseal(self, expected: Binding, sealed: bytes, *, check_announce: bool = True) -> bytes:
+        """Open a payload sealed by ``expected.sender`` for us; its binding must equal
+        ``expected`` (the digest too unless ``check_announce`` is False). Raises AuthError."""
+        if expected.recipient != self.identity.node_id:
+            raise AuthError("we open only what is sealed to us")
         try:
-            plain = self._box(sender).decrypt(sealed)
+            plain = self._box(expected.sender).decrypt(sealed)
         except (nacl.exceptions.CryptoError, ValueError, TypeError) as exc:
-            raise AuthError(f"share from {sender!r} does not open: {exc}") from exc
-        if plain[:8] != round_id.to_bytes(8, "little"):
-            raise AuthError(f"share from {sender!r} was sealed for another round")
-        return plain[8:]
+            raise AuthError(f"{expected.kind} from {expected.sender!r} does not open") from exc
+        got, rest = binding.split(plain)
+        wrong = binding.mismatch(got, expected, check_announce=check_announce)
+        if wrong is not None:
+            raise AuthError(f"{expected.kind} from {expected.sender!r} is bound to another {wrong}")
+        return rest
+
+    def sign(self, kind: Kind | str, body: bytes) -> bytes:
+        return self.identity.sign(binding.signing_context(str(kind), self.zone) + body)
+
+    def verify(self, signer: str, kind: Kind | str, body: bytes, signature: bytes) -> None:
+        """Check ``signer``'s signature over ``body`` as a ``kind`` of our zone. Raises AuthError."""
+        keys = self.directory.get(signer)
+        if type(signature) is not bytes or len(signature) != SIGNATURE_BYTES:
+            raise AuthError(f"{kind} from {signer!r}: missing or short signature")
+        try:
+            keys.verify.verify(binding.signing_context(str(kind), self.zone) + body, signature)
+        except (nacl.exceptions.BadSignatureError, ValueError, TypeError) as exc:
+            raise AuthError(f"{kind} from {signer!r}: bad signature") from exc
 
     def pack(self, message: Message) -> bytes:
         """Encode ``message`` in an envelope from us. Broadcasts are signed; a share carries its
         sealed vector; an aggregate's whole body is sealed to the base station, which
         authenticates it at a fraction of a signature's cost (it verifies N per round)."""
         body = codec.encode_body(message)
+        me = self.identity.node_id
         if isinstance(message, Share):
-            return codec.encode_envelope(Kind.SHARE, self.identity.node_id, body, b"")
+            return codec.encode_envelope(Kind.SHARE, me, body, b"")
         if isinstance(message, Aggregate):
-            sealed = bytes(self._box(message.recipient).encrypt(body))
-            return codec.encode_envelope(Kind.AGGREGATE, self.identity.node_id, sealed, b"")
-        return codec.encode_envelope(kind_of(message), self.identity.node_id, body, self.identity.sign(body))
+            bound = Binding("aggregate", self.zone, message.round_id, me, message.recipient, message.announce_digest)
+            return codec.encode_envelope(Kind.AGGREGATE, me, self.seal(bound, body), b"")
+        kind = kind_of(message)
+        return codec.encode_envelope(kind, me, body, self.sign(kind, body))
 
     def unpack(self, data: bytes) -> tuple[str, Message]:
         """Decode and authenticate a frame: (authenticated sender, message).
 
-        Raises CodecError or AuthError.
+        Raises CodecError or AuthError (AuthError("unknown node ...") if the sender's key is
+        not in the directory).
 
-        Checks: the signer is known, the signature covers the body (shares are checked when
-        opened), and the envelope's sender is the sender the body names.
+        Checks: the signer is known, the signature covers the kind, zone and body (shares are
+        checked when opened, against the round they claim), an aggregate's binding names us,
+        this zone and the round and digest its body carries, and the envelope's sender is the
+        sender the body names.
         """
         env = codec.decode_envelope(data)
-        keys = self.directory.get(env.sender)
+        self.directory.get(env.sender)
         body = env.body
+        bound: Binding | None = None
         if env.kind in (Kind.SHARE, Kind.AGGREGATE):
             if env.signature:
                 raise CodecError(f"{env.kind.value}: unexpected signature")
             if env.kind is Kind.AGGREGATE:
-                try:
-                    body = self._box(env.sender).decrypt(env.body)
-                except (nacl.exceptions.CryptoError, ValueError, TypeError) as exc:
-                    raise AuthError(f"aggregate from {env.sender!r} does not open: {exc}") from exc
+                bound, body = self._open_aggregate(env.sender, env.body)
         else:
-            if len(env.signature) != SIGNATURE_BYTES:
-                raise AuthError(f"{env.kind.value} from {env.sender!r}: missing or short signature")
-            try:
-                keys.verify.verify(env.body, env.signature)
-            except nacl.exceptions.BadSignatureError as exc:
-                raise AuthError(f"{env.kind.value} from {env.sender!r}: bad signature") from exc
+            self.verify(env.sender, env.kind, env.body, env.signature)
         message = codec.decode_body(env.kind, body)
         claimed = getattr(message, "sender", None)
         if claimed is not None and claimed != env.sender:
             raise AuthError(f"{env.kind.value}: envelope sender {env.sender!r} != body sender {claimed!r}")
-        if isinstance(message, Aggregate) and message.recipient != self.identity.node_id:
-            raise AuthError(f"aggregate from {env.sender!r} is for {message.recipient!r}")
+        if isinstance(message, Aggregate):
+            if message.recipient != self.identity.node_id:
+                raise AuthError(f"aggregate from {env.sender!r} is for {message.recipient!r}")
+            if bound is None or (message.round_id, message.announce_digest) != (bound.round_id, bound.announce):
+                raise AuthError(f"aggregate from {env.sender!r}: body and binding disagree")
         return env.sender, message
 
-    def sender_of(self, data: bytes) -> str:
-        """The envelope's claimed sender, without authenticating (for logging rejections)."""
-        return codec.decode_envelope(data).sender
+    def _open_aggregate(self, sender: str, sealed: bytes) -> tuple[Binding, bytes]:
+        try:
+            plain = self._box(sender).decrypt(sealed)
+        except (nacl.exceptions.CryptoError, ValueError, TypeError) as exc:
+            raise AuthError(f"aggregate from {sender!r} does not open") from exc
+        got, body = binding.split(plain)
+        want = Binding("aggregate", self.zone, got.round_id, sender, self.identity.node_id, got.announce)
+        wrong = binding.mismatch(got, want)
+        if wrong is not None:
+            raise AuthError(f"aggregate from {sender!r} is bound to another {wrong}")
+        return got, body

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from . import ring
+from . import codec, ring
 from .errors import ConfigError, LocalProtocolError, RemoteProtocolError
 from .events import Decided, Output, Phase, RoundFailed
 from .graph import Digraph
@@ -62,6 +62,8 @@ class _Collect:
     phase: Phase
     deadline: float
     started: float
+    digest: bytes
+    """codec.announce_digest of the announce: aggregates must carry it, the result does."""
     sums: dict[str, AnyVec] = field(default_factory=dict)
 
 
@@ -109,14 +111,11 @@ class BaseStationMachine:
             sub = sub.with_dummy(self.dummy_id)
             dummy = self.dummy_id
         p = self.params
-        announce = Announce(
-            round_id=self._next_round, zone=p.zone, base=self.base_id, members=names,
-            graph=tuple((v, sub.out[v]) for v in sub.nodes), dummy=dummy,
-            grid_lo_kmh=p.grid.lo_kmh, grid_hi_kmh=p.grid.hi_kmh, grid_m=p.grid.m,
-            arithmetic=p.arithmetic, frac_bits=p.frac_bits, mask=p.mask,
-            affine_a=p.affine_a, affine_b=p.affine_b, timeout_s=p.timeout_s, epoch=epoch,
-            cost_bound=p.cost_bound,
-        )  # fmt: skip
+        try:
+            announce = self._announce(names, sub, dummy, epoch)
+        except ValueError as exc:  # an epoch or member set a message cannot carry
+            raise LocalProtocolError(f"cannot announce: {exc}", round_id=self._next_round, sender=None,
+                                     phase=self.phase.value) from exc  # fmt: skip
         if p.arithmetic is Arithmetic.RING:
             try:
                 ring.check_capacity(ring.FixedPoint(p.frac_bits), max_abs_value=mask_bound(announce),
@@ -126,9 +125,20 @@ class BaseStationMachine:
                                          phase=self.phase.value) from exc  # fmt: skip
         out: list[Output] = self._abort("superseded by a newer round") if self.in_progress() else []
         self._next_round += 1
-        self._round = _Collect(announce, Phase.COLLECTING, now + p.timeout_s, now)
+        self._round = _Collect(announce, Phase.COLLECTING, now + p.timeout_s, now, codec.announce_digest(announce))
         out.append(announce)
         return out
+
+    def _announce(self, names: tuple[str, ...], sub: Digraph, dummy: str | None, epoch: int) -> Announce:
+        p = self.params
+        return Announce(
+            round_id=self._next_round, zone=p.zone, base=self.base_id, members=names,
+            graph=tuple((v, sub.out[v]) for v in sub.nodes), dummy=dummy,
+            grid_lo_kmh=p.grid.lo_kmh, grid_hi_kmh=p.grid.hi_kmh, grid_m=p.grid.m,
+            arithmetic=p.arithmetic, frac_bits=p.frac_bits, mask=p.mask,
+            affine_a=p.affine_a, affine_b=p.affine_b, timeout_s=p.timeout_s, epoch=epoch,
+            cost_bound=p.cost_bound,
+        )  # fmt: skip
 
     def handle(self, message: Message, now: float, sender: str | None = None) -> list[Output]:
         """Take an authenticated aggregate; anything else is a RemoteProtocolError."""
@@ -143,6 +153,8 @@ class BaseStationMachine:
             raise error(f"the base station does not accept {kind_of(message).value}")
         if r is None or message.round_id != r.announce.round_id:
             raise error("aggregate for a round that is not the current one")
+        if message.announce_digest != r.digest:
+            raise error("aggregate answers another announce of this round")
         if message.sender in r.sums:
             if np.array_equal(r.sums[message.sender], message.vector.array()):
                 return []  # a repeat, harmless in any phase
@@ -201,7 +213,7 @@ class BaseStationMachine:
         # term makes every entry distinct and encodes the highest-speed rule).
         index = argmin_highest(total.view(np.int64) if a.arithmetic is Arithmetic.RING else total)
         r.phase = Phase.DONE
-        return [Result(a.round_id, index, a.members), Decided(a.round_id, index, a.members)]
+        return [Result(a.round_id, index, a.members, r.digest), Decided(a.round_id, index, a.members)]
 
     def _abort(self, reason: str) -> list[Output]:
         r = self._round

@@ -16,25 +16,36 @@ Bodies (all keys required, no others allowed)::
                lo:float hi:float m:int ar:str fb:int mask:str a:float b:float to:float ep:int
                cb:float
     share    : r:int from:str to:str sealed:bin
-    aggregate: r:int from:str to:str vec:VEC
-    result   : r:int idx:int mem:[str]
+    aggregate: r:int from:str to:str vec:VEC ad:bin(32)
+    result   : r:int idx:int mem:[str] ad:bin(32)
     abort    : r:int why:str
     VEC      : {dt:str ("<u8" | "<f8"), n:int, d:bin (n * 8 bytes, little-endian)}
 
-A share's sealed payload is the VEC map of its vector. Decoding checks exact types (a bool is
-not an int, an int is not a float), rejects missing or extra keys and any size mismatch, and
-raises :class:`CodecError` on anything malformed; it never unpickles.
+``ad`` is the digest of the announce the message answers (:func:`announce_digest`). A share's
+sealed payload is a binding header (binding.py) and the VEC map of its vector; an aggregate's
+envelope body is a binding header and its body, sealed to the base station.
+
+Decoding checks exact types (a bool is not an int, an int is not a float), rejects missing or
+extra keys and any size mismatch, and raises :class:`CodecError` on anything malformed; it never
+unpickles. msgpack itself is given hard limits per container (:data:`ENVELOPE_LIMITS`,
+:data:`BODY_LIMITS`), so a frame declaring a million-key map or a huge string is refused at its
+header, before anything is allocated; error messages never echo more than a few bytes of what
+the peer sent.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import msgpack
 
+from .binding import digest
 from .errors import CodecError
 from .messages import (
+    DIGEST_BYTES,
+    MAX_GRID,
+    MAX_MEMBERS,
     PROTOCOL_VERSION,
     Abort,
     Aggregate,
@@ -47,9 +58,30 @@ from .messages import (
     Share,
     Vector,
     kind_of,
+    valid_id,
 )
 
-MAX_FRAME_BYTES = 8 * 1024 * 1024
+MAX_FRAME_BYTES = 4 * 1024 * 1024
+"""No protocol frame is larger (an announce of MAX_MEMBERS with a dense graph stays below it)."""
+MAX_STR = 256
+"""Longest string anywhere in a frame: ids are at most MAX_ID_LEN, an abort reason 256."""
+MAX_VECTOR_BYTES = 8 * MAX_GRID
+
+
+@dataclass(frozen=True, slots=True)
+class Limits:
+    """Per-container limits handed to msgpack's unpacker (it refuses a frame at the header)."""
+
+    max_bin_len: int
+    max_str_len: int = MAX_STR
+    max_array_len: int = MAX_MEMBERS
+    max_map_len: int = MAX_MEMBERS + 1
+    max_ext_len: int = 0
+
+
+ENVELOPE_LIMITS = Limits(max_bin_len=MAX_FRAME_BYTES, max_array_len=0, max_map_len=8)
+BODY_LIMITS = Limits(max_bin_len=MAX_VECTOR_BYTES + 1024)
+VECTOR_LIMITS = Limits(max_bin_len=MAX_VECTOR_BYTES, max_array_len=0, max_map_len=4)
 
 ENVELOPE_KEYS = frozenset({"v", "k", "f", "b", "s"})
 VECTOR_KEYS = frozenset({"dt", "n", "d"})
@@ -58,8 +90,8 @@ BODY_KEYS: dict[Kind, frozenset[str]] = {
         {"r", "z", "base", "mem", "g", "dummy", "lo", "hi", "m", "ar", "fb", "mask", "a", "b", "to", "ep", "cb"}
     ),
     Kind.SHARE: frozenset({"r", "from", "to", "sealed"}),
-    Kind.AGGREGATE: frozenset({"r", "from", "to", "vec"}),
-    Kind.RESULT: frozenset({"r", "idx", "mem"}),
+    Kind.AGGREGATE: frozenset({"r", "from", "to", "vec", "ad"}),
+    Kind.RESULT: frozenset({"r", "idx", "mem", "ad"}),
     Kind.ABORT: frozenset({"r", "why"}),
 }
 
@@ -81,24 +113,38 @@ def _pack(obj: Any) -> bytes:
     return msgpack.packb(obj, use_bin_type=True)  # type: ignore[no-any-return]
 
 
-def _unpack(data: bytes, what: str) -> Any:
-    if not isinstance(data, (bytes, bytearray)):
+def show(value: object, limit: int = 32) -> str:
+    """A short, printable rendering of peer-supplied ``value`` for error messages and logs."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}...({len(text)} chars)"
+
+
+def unpack_limited(data: bytes, what: str, limits: Limits) -> Any:
+    """msgpack-decode ``data`` under ``limits``. Raises CodecError on anything it refuses."""
+    if type(data) not in (bytes, bytearray):
         raise CodecError(f"{what}: expected bytes, got {type(data).__name__}")
     if len(data) > MAX_FRAME_BYTES:
         raise CodecError(f"{what}: {len(data)} bytes exceeds the {MAX_FRAME_BYTES}-byte limit")
     try:
-        return msgpack.unpackb(bytes(data), raw=False, strict_map_key=True, use_list=True)
+        return msgpack.unpackb(
+            bytes(data), raw=False, strict_map_key=True, use_list=True,
+            max_bin_len=limits.max_bin_len, max_str_len=limits.max_str_len,
+            max_array_len=limits.max_array_len, max_map_len=limits.max_map_len, max_ext_len=limits.max_ext_len,
+        )  # fmt: skip
     except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError, TypeError) as exc:
-        raise CodecError(f"{what}: not valid msgpack ({exc})") from exc
+        # ValueError covers limits exceeded, bad UTF-8 and truncation; TypeError unhashable keys.
+        raise CodecError(f"{what}: not valid msgpack ({show(str(exc), 80)})") from exc
+    except RecursionError as exc:
+        raise CodecError(f"{what}: nested too deeply") from exc
 
 
 def _map(obj: Any, keys: frozenset[str], what: str) -> dict[str, Any]:
     if type(obj) is not dict:
         raise CodecError(f"{what}: expected a map, got {type(obj).__name__}")
-    got = set(obj)
-    if got != keys:
-        missing, extra = sorted(keys - got), sorted(got - keys)
-        raise CodecError(f"{what}: missing keys {missing}, unexpected keys {extra}")
+    if len(obj) != len(keys) or any(type(k) is not str or k not in keys for k in obj):
+        # Never sort or print the peer's keys: they may mix types or be huge.
+        missing = sorted(k for k in keys if k not in obj)
+        raise CodecError(f"{what}: wrong keys ({len(obj)} given, missing {missing})")
     return obj
 
 
@@ -111,16 +157,23 @@ def _typed(obj: dict[str, Any], key: str, typ: type, what: str) -> Any:
 
 def _str_list(obj: dict[str, Any], key: str, what: str) -> tuple[str, ...]:
     value = _typed(obj, key, list, what)
-    if any(type(x) is not str for x in value):
-        raise CodecError(f"{what}.{key}: expected a list of str")
+    if any(type(x) is not str or not valid_id(x) for x in value):
+        raise CodecError(f"{what}.{key}: expected a list of node ids")
     return tuple(value)
+
+
+def _digest_field(obj: dict[str, Any], what: str) -> bytes:
+    value = _typed(obj, "ad", bytes, what)
+    if len(value) != DIGEST_BYTES:
+        raise CodecError(f"{what}.ad: expected {DIGEST_BYTES} bytes, got {len(value)}")
+    return value  # type: ignore[no-any-return]
 
 
 def _build(cls: type, what: str, **kwargs: Any) -> Any:
     try:
         return cls(**kwargs)
     except ValueError as exc:
-        raise CodecError(f"{what}: {exc}") from exc
+        raise CodecError(f"{what}: {show(str(exc), 120)}") from exc
 
 
 # ---------------------------------------------------------------- vectors
@@ -147,7 +200,7 @@ def encode_vector(vector: Vector) -> bytes:
 
 
 def decode_vector(data: bytes) -> Vector:
-    return _vector_from(_unpack(data, "vector"), "vector")
+    return _vector_from(unpack_limited(data, "vector", VECTOR_LIMITS), "vector")
 
 
 # ---------------------------------------------------------------- bodies
@@ -169,9 +222,10 @@ def encode_body(message: Message) -> bytes:
         obj = {"r": message.round_id, "from": message.sender, "to": message.recipient, "sealed": message.sealed}
     elif isinstance(message, Aggregate):
         obj = {"r": message.round_id, "from": message.sender, "to": message.recipient,
-               "vec": _vector_obj(message.vector)}  # fmt: skip
+               "vec": _vector_obj(message.vector), "ad": message.announce_digest}  # fmt: skip
     elif isinstance(message, Result):
-        obj = {"r": message.round_id, "idx": message.wire_index, "mem": list(message.members)}
+        obj = {"r": message.round_id, "idx": message.wire_index, "mem": list(message.members),
+               "ad": message.announce_digest}  # fmt: skip
     elif isinstance(message, Abort):
         obj = {"r": message.round_id, "why": message.reason}
     else:
@@ -183,16 +237,18 @@ def _enum(enum: type, value: str, what: str) -> Any:
     try:
         return enum(value)
     except ValueError as exc:
-        raise CodecError(f"{what}: unknown value {value!r}") from exc
+        raise CodecError(f"{what}: unknown value {show(value)}") from exc
 
 
 def decode_body(kind: Kind, body: bytes) -> Message:
     """Decode a body of a known kind. Raises CodecError on anything malformed."""
     what = kind.value
-    m = _map(_unpack(body, what), BODY_KEYS[kind], what)
+    m = _map(unpack_limited(body, what, BODY_LIMITS), BODY_KEYS[kind], what)
     r = _typed(m, "r", int, what)
     if kind is Kind.ANNOUNCE:
         graph_obj = _typed(m, "g", dict, what)
+        if any(type(v) is not str or not valid_id(v) for v in graph_obj):
+            raise CodecError(f"{what}.g: keys must be node ids")
         graph: list[tuple[str, tuple[str, ...]]] = []
         for v in sorted(graph_obj):
             graph.append((v, _str_list(graph_obj, v, f"{what}.g")))
@@ -218,11 +274,13 @@ def decode_body(kind: Kind, body: bytes) -> Message:
         return _build(  # type: ignore[no-any-return]
             Aggregate, what, round_id=r, sender=_typed(m, "from", str, what),
             vector=_vector_from(m["vec"], f"{what}.vec"), recipient=_typed(m, "to", str, what),
+            announce_digest=_digest_field(m, what),
         )  # fmt: skip
     if kind is Kind.RESULT:
         return _build(  # type: ignore[no-any-return]
-            Result, what, round_id=r, wire_index=_typed(m, "idx", int, what), members=_str_list(m, "mem", what)
-        )
+            Result, what, round_id=r, wire_index=_typed(m, "idx", int, what), members=_str_list(m, "mem", what),
+            announce_digest=_digest_field(m, what),
+        )  # fmt: skip
     return _build(Abort, what, round_id=r, reason=_typed(m, "why", str, what))  # type: ignore[no-any-return]
 
 
@@ -235,20 +293,28 @@ def encode_envelope(kind: Kind, sender: str, body: bytes, signature: bytes) -> b
 
 def decode_envelope(data: bytes) -> Envelope:
     """Decode the outer map; the body stays bytes. Raises CodecError."""
-    m = _map(_unpack(data, "envelope"), ENVELOPE_KEYS, "envelope")
+    m = _map(unpack_limited(data, "envelope", ENVELOPE_LIMITS), ENVELOPE_KEYS, "envelope")
     version = _typed(m, "v", int, "envelope")
     if version != PROTOCOL_VERSION:
         raise CodecError(f"envelope: protocol version {version}, expected {PROTOCOL_VERSION}")
     kind = _enum(Kind, _typed(m, "k", str, "envelope"), "envelope.k")
     sender = _typed(m, "f", str, "envelope")
-    if not sender:
-        raise CodecError("envelope.f: empty sender")
+    if not valid_id(sender):
+        raise CodecError(f"envelope.f: not a node id: {show(sender)}")
     return Envelope(kind, sender, _typed(m, "b", bytes, "envelope"), _typed(m, "s", bytes, "envelope"))
 
 
 def encode_message(message: Message, sender: str, signature: bytes = b"") -> bytes:
     """Unsigned convenience: envelope(body(message)). Signing lives in auth.py."""
     return encode_envelope(kind_of(message), sender, encode_body(message), signature)
+
+
+def announce_digest(announce: Announce) -> bytes:
+    """The digest shares, aggregates and results bind to: of the announce's body with its graph
+    in a canonical (sorted) order, so the base station's object and a vehicle's decoded copy
+    give the same bytes."""
+    canonical = replace(announce, graph=tuple(sorted(announce.graph)))
+    return digest(encode_body(canonical))
 
 
 def decode_message(data: bytes) -> tuple[Envelope, Message]:

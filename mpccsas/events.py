@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from enum import StrEnum
 from typing import Protocol
 
+from .binding import Binding
 from .messages import Message
 
 
@@ -62,8 +63,11 @@ Output = Message | Event
 
 
 class Sealer(Protocol):
-    """End-to-end sealing of share payloads (auth.Keyring implements it)."""
+    """End-to-end sealing of share payloads, bound to what they are for (auth.Keyring)."""
 
-    def seal(self, recipient: str, round_id: int, plaintext: bytes) -> bytes: ...
+    @property
+    def zone(self) -> str: ...
 
-    def unseal(self, sender: str, round_id: int, sealed: bytes) -> bytes: ...
+    def seal(self, bound: Binding, plaintext: bytes) -> bytes: ...
+
+    def unseal(self, expected: Binding, sealed: bytes, *, check_announce: bool = True) -> bytes: ...

@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 from . import codec, optimum
 from .auth import Keyring
 from .basestation import BaseStationMachine, RoundParams
+from .binding import Binding
 from .dpcsas import run_dpcsas
 from .emissions import TABLE_I, CostModel
 from .fakelink import FakeLink, RoundOutcome, make_keyrings
@@ -48,12 +49,16 @@ class RecordingSealer:
     inner: Keyring
     opened: dict[str, bytes] = field(default_factory=dict)
 
-    def seal(self, recipient: str, round_id: int, plaintext: bytes) -> bytes:
-        return self.inner.seal(recipient, round_id, plaintext)
+    @property
+    def zone(self) -> str:
+        return self.inner.zone
 
-    def unseal(self, sender: str, round_id: int, sealed: bytes) -> bytes:
-        plain = self.inner.unseal(sender, round_id, sealed)
-        self.opened[sender] = plain
+    def seal(self, bound: Binding, plaintext: bytes) -> bytes:
+        return self.inner.seal(bound, plaintext)
+
+    def unseal(self, expected: Binding, sealed: bytes, *, check_announce: bool = True) -> bytes:
+        plain = self.inner.unseal(expected, sealed, check_announce=check_announce)
+        self.opened[expected.sender] = plain
         return plain
 
 

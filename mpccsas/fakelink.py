@@ -33,13 +33,13 @@ class RoundOutcome:
     messages_by_kind: Counter[str] = field(default_factory=Counter)
 
 
-def make_keyrings(ids: Iterable[str], rng: np.random.Generator) -> dict[str, Keyring]:
-    """Keyrings for ``ids`` that all know each other (seeded, for tests and experiments)."""
+def make_keyrings(ids: Iterable[str], rng: np.random.Generator, zone: str = "zone-0") -> dict[str, Keyring]:
+    """Keyrings for ``ids`` in ``zone`` that all know each other (seeded, for tests and experiments)."""
     directory = KeyDirectory()
     identities = {i: Identity.from_seed(i, rng.bytes(32)) for i in ids}
     for i, ident in identities.items():
         directory.add(i, ident.public_key)
-    return {i: Keyring(ident, directory) for i, ident in identities.items()}
+    return {i: Keyring(ident, directory, zone) for i, ident in identities.items()}
 
 
 class FakeLink:

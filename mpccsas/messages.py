@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 
 # Dtype tags allowed on the wire: ring shares and the paper's real-valued parts.
 DTYPE_RING = "<u8"
@@ -31,7 +31,9 @@ AnyVec = NDArray[Any]
 
 MAX_ID_LEN = 64
 MAX_MEMBERS = 4096
-MAX_GRID = 100_000
+MAX_GRID = 10_000
+MAX_EPOCH = 2**63 - 1
+DIGEST_BYTES = 32
 
 
 class Kind(StrEnum):
@@ -74,6 +76,11 @@ def _check_id(what: str, value: str) -> None:
 def _check_round(value: int) -> None:
     if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < 2**63:
         raise ValueError(f"round id must be an int in [0, 2^63), got {value!r}")
+
+
+def _check_digest(value: bytes) -> None:
+    if not isinstance(value, bytes) or len(value) != DIGEST_BYTES:
+        raise ValueError(f"announce digest must be {DIGEST_BYTES} bytes")
 
 
 @dataclass(frozen=True, slots=True)
@@ -166,8 +173,8 @@ class Announce:
             raise ValueError("affine mapping needs a finite a > 0 and a finite b")
         if not (math.isfinite(self.timeout_s) and self.timeout_s > 0):
             raise ValueError("timeout_s must be a positive number")
-        if isinstance(self.epoch, bool) or not isinstance(self.epoch, int) or self.epoch < 0:
-            raise ValueError("epoch must be an int >= 0")
+        if isinstance(self.epoch, bool) or not isinstance(self.epoch, int) or not 0 <= self.epoch <= MAX_EPOCH:
+            raise ValueError("epoch must be an int in [0, 2^63)")
         if not (math.isfinite(self.cost_bound) and self.cost_bound > 0):
             raise ValueError("cost_bound must be a positive number")
 
@@ -210,11 +217,14 @@ class Aggregate:
     vector: Vector
     recipient: str
     """The base station: the whole body is sealed to it (auth.Keyring.pack)."""
+    announce_digest: bytes
+    """Digest of the announce this sum answers (binding.digest of its canonical body)."""
 
     def __post_init__(self) -> None:
         _check_round(self.round_id)
         _check_id("sender", self.sender)
         _check_id("recipient", self.recipient)
+        _check_digest(self.announce_digest)
 
 
 @dataclass(frozen=True, slots=True)
@@ -223,11 +233,16 @@ class Result:
     wire_index: int
     """Arg-min position in the (possibly permuted) aggregate; vehicles map it to a speed."""
     members: tuple[str, ...]
+    announce_digest: bytes
+    """Digest of the announce this result decides: a result never applies to another round's set."""
 
     def __post_init__(self) -> None:
         _check_round(self.round_id)
         if isinstance(self.wire_index, bool) or not 0 <= self.wire_index < MAX_GRID:
             raise ValueError("wire_index out of range")
+        if len(self.members) > MAX_MEMBERS:
+            raise ValueError(f"a result names at most {MAX_MEMBERS} members")
+        _check_digest(self.announce_digest)
 
 
 @dataclass(frozen=True, slots=True)

@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import codec, masks, ring, sharing
+from .binding import NO_DIGEST, Binding
 from .errors import AuthError, CodecError, LocalProtocolError, MpccsasError, RemoteProtocolError
 from .events import Advice, Output, Phase, Rejected, RoundFailed, Sealer
 from .messages import (
@@ -90,6 +91,8 @@ class _Round:
     phase: Phase
     deadline: float
     expected: frozenset[str]
+    digest: bytes = NO_DIGEST
+    """codec.announce_digest of the announce: every share, aggregate and result is bound to it."""
     kept: AnyVec | None = None
     received: dict[str, bytes] = field(default_factory=dict)  # sender -> sealed (for dup checks)
     vectors: dict[str, AnyVec] = field(default_factory=dict)
@@ -167,15 +170,18 @@ class ParticipantMachine:
             raise self._error("stale announce", a)
         if a.base != self.base_id:
             raise self._error(f"announce names base {a.base!r}", a)
+        if a.zone != self._sealer.zone:
+            raise self._error(f"announce is for zone {a.zone!r}", a)
         self._last_round_id = a.round_id
         out: list[Output] = []
         if current is not None and current.phase in (Phase.SHARING, Phase.AWAITING_RESULT):
             out.append(RoundFailed(current.announce.round_id, "superseded by a newer round"))
         self._drop_buffer_below(a.round_id)
+        digest = codec.announce_digest(a)
         if self.node_id not in dict(a.graph):
-            self._round = _Round(a, Phase.IDLE, now + a.timeout_s, frozenset())
+            self._round = _Round(a, Phase.IDLE, now + a.timeout_s, frozenset(), digest)
             return out
-        self._round = _Round(a, Phase.SHARING, now + a.timeout_s, frozenset(a.in_of(self.node_id)))
+        self._round = _Round(a, Phase.SHARING, now + a.timeout_s, frozenset(a.in_of(self.node_id)), digest)
         out.extend(self._start(self._round))
         for key in sorted(k for k in self._buffer if k[0] == a.round_id):
             share = self._buffer.pop(key)
@@ -197,7 +203,7 @@ class ParticipantMachine:
                 return []
             raise self._error("second, different share from the same sender", s)
         try:
-            vec = codec.decode_vector(self._sealer.unseal(s.sender, s.round_id, s.sealed))
+            vec = codec.decode_vector(self._sealer.unseal(self._share_binding(s, r.digest), s.sealed))
         except (AuthError, CodecError) as exc:
             raise self._error(f"share rejected: {exc}", s) from exc
         a = r.announce
@@ -215,8 +221,8 @@ class ParticipantMachine:
 
     def _on_result(self, res: Result, now: float) -> list[Output]:
         r = self._current()
-        if res.members != r.announce.members:
-            raise self._error("result's member list differs from the announce", res)
+        if res.announce_digest != r.digest or res.members != r.announce.members:
+            raise self._error("result does not answer this round's announce", res)
         if res.wire_index >= r.announce.grid_m:
             raise self._error("result index outside the grid", res)
         r.phase = Phase.DONE
@@ -261,8 +267,9 @@ class ParticipantMachine:
         if s.recipient != self.node_id:
             raise self._error("share addressed to another node", s)
         # Open it now: a forged share must not take the (round, sender) slot of the real one.
+        # Its announce digest is checked when the round starts and it is handled for real.
         try:
-            self._sealer.unseal(s.sender, s.round_id, s.sealed)
+            self._sealer.unseal(self._share_binding(s, NO_DIGEST), s.sealed, check_announce=False)
         except AuthError as exc:
             raise self._error(f"early share rejected: {exc}", s) from exc
         key = (s.round_id, s.sender)
@@ -274,6 +281,9 @@ class ParticipantMachine:
             raise self._error("early-share buffer full", s)
         self._buffer[key] = s
         return []
+
+    def _share_binding(self, s: Share, digest: bytes) -> Binding:
+        return Binding("share", self._sealer.zone, s.round_id, s.sender, self.node_id, digest)
 
     def _drop_buffer_below(self, round_id: int) -> None:
         for key in [k for k in self._buffer if k[0] < round_id]:
@@ -291,7 +301,7 @@ class ParticipantMachine:
         else:
             total = sharing.recombine_real(parts) if parts else np.zeros(a.grid_m)
         r.phase = Phase.AWAITING_RESULT
-        return [Aggregate(a.round_id, self.node_id, Vector.of(total), a.base)]
+        return [Aggregate(a.round_id, self.node_id, Vector.of(total), a.base, r.digest)]
 
     def _start(self, r: _Round) -> list[Output]:
         return []
@@ -369,7 +379,8 @@ class VehicleMachine(ParticipantMachine):
         r.kept = shares[0]
         out: list[Output] = []
         for recipient, share in zip(outs, shares[1:], strict=True):
-            sealed = self._sealer.seal(recipient, a.round_id, codec.encode_vector(Vector.of(share)))
+            bound = Binding("share", self._sealer.zone, a.round_id, self.node_id, recipient, r.digest)
+            sealed = self._sealer.seal(bound, codec.encode_vector(Vector.of(share)))
             out.append(Share(a.round_id, self.node_id, recipient, sealed))
         return out
 

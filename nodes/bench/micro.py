@@ -24,6 +24,7 @@ import numpy as np
 from mpccsas import codec, optimum
 from mpccsas.auth import Keyring
 from mpccsas.basestation import BaseStationMachine, RoundParams
+from mpccsas.binding import NO_DIGEST, Binding
 from mpccsas.dpcsas import run_dpcsas
 from mpccsas.emissions import CostModel
 from mpccsas.experiments import BASE_ID, paper_fleet
@@ -178,16 +179,21 @@ def _announce(n: int, m: int = 100) -> tuple[Announce, dict[str, Keyring], list[
     return announce, _keyrings(ids), fleet
 
 
+def _share_binding(ring: Keyring, sender: str, recipient: str) -> Binding:
+    """Round 1 of the keyrings' zone; the digest's value does not change any size or cost."""
+    return Binding("share", ring.zone, 1, sender, recipient, NO_DIGEST)
+
+
 def _share_parts(m: int, rng: np.random.Generator) -> dict[str, int]:
     sender, recipient = "R004-1", "R005-1"
     keyrings = _keyrings([sender, recipient, BASE_ID])
     vector = Vector.of(rng.integers(0, 2**64, size=m, dtype=np.uint64))
     vec_map = codec.encode_vector(vector)
-    sealed = keyrings[sender].seal(recipient, 1, vec_map)
+    sealed = keyrings[sender].seal(_share_binding(keyrings[sender], sender, recipient), vec_map)
     share = Share(1, sender, recipient, sealed)
     body = codec.encode_body(share)
     frame = keyrings[sender].pack(share)
-    aggregate = keyrings[sender].pack(Aggregate(1, sender, vector, BASE_ID))
+    aggregate = keyrings[sender].pack(Aggregate(1, sender, vector, BASE_ID, NO_DIGEST))
     payload = len(vector.data)
     return {
         "M": m,
@@ -206,7 +212,7 @@ def wire_bytes(ms: Sequence[int] = (19, 100), announce_ns: Sequence[int] = (6, 1
     """Bytes of one Share frame per grid size M, split as the codec builds it, and frame sizes.
 
     ``payload_bytes`` is the vector (8 M); the rest of ``frame_bytes`` is, in order of wrapping,
-    ``vector_codec_bytes`` (the VEC map), ``sealing_bytes`` (round-id prefix, nonce and MAC of
+    ``vector_codec_bytes`` (the VEC map), ``sealing_bytes`` (binding header, nonce and MAC of
     crypto_box), ``share_body_codec_bytes`` (the share body map) and ``envelope_bytes`` (the
     envelope map). Ids are the paper's ``R004-1`` -> ``R005-1``, round id 1 (a longer id or a
     larger round id adds a few bytes). ``announce_frame_bytes`` is per fleet size on a ring.
@@ -303,17 +309,17 @@ def crypto_codec(m: int = 100, announce_ns: Sequence[int] = (6, 120), repeats: i
     me, peer = keyrings[sender], keyrings[recipient]
     vector = Vector.of(rng.integers(0, 2**64, size=m, dtype=np.uint64))
     vec_map = codec.encode_vector(vector)
-    sealed = me.seal(recipient, 1, vec_map)
+    bound = _share_binding(me, sender, recipient)
+    sealed = me.seal(bound, vec_map)
     share = Share(1, sender, recipient, sealed)
-    aggregate = Aggregate(1, sender, vector, BASE_ID)
+    aggregate = Aggregate(1, sender, vector, BASE_ID, NO_DIGEST)
     body = codec.encode_body(aggregate)
-    signature = me.identity.sign(body)
-    verify_key = peer.directory.get(sender).verify
+    signature = me.sign("result", body)
     ops: dict[str, dict[str, float]] = {
-        "seal": time_op(lambda: me.seal(recipient, 1, vec_map), repeats=repeats),
-        "unseal": time_op(lambda: peer.unseal(sender, 1, sealed), repeats=repeats),
-        "sign": time_op(lambda: me.identity.sign(body), repeats=repeats),
-        "verify": time_op(lambda: verify_key.verify(body, signature), repeats=repeats),
+        "seal": time_op(lambda: me.seal(bound, vec_map), repeats=repeats),
+        "unseal": time_op(lambda: peer.unseal(bound, sealed), repeats=repeats),
+        "sign": time_op(lambda: me.sign("result", body), repeats=repeats),
+        "verify": time_op(lambda: peer.verify(sender, "result", body, signature), repeats=repeats),
         "decode_vector": time_op(lambda: codec.decode_vector(vec_map), repeats=repeats),
     }
     ops |= _codec_ops("share", share, me, peer, repeats)
@@ -321,7 +327,7 @@ def crypto_codec(m: int = 100, announce_ns: Sequence[int] = (6, 120), repeats: i
     for n in announce_ns:
         announce, rings, fleet = _announce(n, m)
         ops |= _codec_ops(f"announce_n{n}", announce, rings[BASE_ID], rings[fleet[0][0]], repeats)
-        result = Result(announce.round_id, 0, announce.members)
+        result = Result(announce.round_id, 0, announce.members, codec.announce_digest(announce))
         ops |= _codec_ops(f"result_n{n}", result, rings[BASE_ID], rings[fleet[0][0]], repeats)
         ops[f"vehicle_handle_announce_n{n}"] = _handle_announce_us(n, repeats)
     paths = {n: _vehicle_path(n) for n in announce_ns}

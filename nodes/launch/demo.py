@@ -24,9 +24,9 @@ from mpccsas.errors import ConfigError, MpccsasError
 from nodes.launch.demo_report import build_report, draw_plots
 from nodes.launch.fleet import BASE_ID, DUMMY_ID, Fleet
 from nodes.launch.procs import Proc, embedded_router, spawn
-from nodes.net import lifecycle, reports, topics, zconfig
+from nodes.net import lifecycle, topics, zconfig
 from nodes.net.output import console, write_json
-from nodes.net.runtime import NodeRuntime
+from nodes.net.runtime import Item, NodeRuntime
 from nodes.net.zone_config import load as load_zone
 from nodes.roles.models import resolve_model
 from nodes.roles.observer import Observer
@@ -82,16 +82,18 @@ class Launcher:
         # Its own subscription: the observer only subscribes to reports and advice.
         rt.subscribe(topics.positions(rt.zone), "positions")
 
-    def on_positions(self, payload: bytes) -> None:
-        try:
-            _, body = reports.unpack(payload, self.rt.directory)
-        except MpccsasError as exc:
-            self.rt.reject(f"positions: {exc}")
+    def on_positions(self, item: Item) -> None:
+        decoded = self.rt.decode_report(item, "positions")
+        if decoded is None:
+            return
+        sender, body = decoded
+        if self.rt.roles.get(sender) != "bridge":
+            self.rt.count("role", f"positions from {sender}")
             return
         if body["epoch"] <= self.epoch:
             return
-        self.epoch, self.sim_t = int(body["epoch"]), float(body["t"])
-        participants: dict[str, str] = body["participants"]
+        participants: dict[str, str] = {v: t for v, t in body["participants"].items() if t in self.models}
+        self.epoch, self.sim_t = body["epoch"], float(body.get("t", self.sim_t))
         for vid in sorted(set(participants) - self.running):
             self.car_type[vid] = participants[vid]
             self.fleet.add_vehicle(vid, self.models[participants[vid]], wait=False)
@@ -182,7 +184,7 @@ def _drive(rt: NodeRuntime, observer: Observer, launcher: Launcher, bridge: Proc
             if item is None:
                 continue
             if item.tag == "positions":
-                launcher.on_positions(item.payload)
+                launcher.on_positions(item)
                 ok = sum(1 for v in observer.rounds.values() if v.report and v.report["status"] == "ok")
                 info = f"t={launcher.sim_t:.0f}s vehicles={len(launcher.running)} rounds ok={ok}"
                 progress.update(task, completed=launcher.epoch, info=info)

@@ -10,8 +10,10 @@ computed here from the configured models, never by the base station.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,6 +24,7 @@ from mpccsas.optimum import grid_optimum
 from nodes.launch.procs import Proc, spawn
 from nodes.net import keys as keyfiles
 from nodes.net import lifecycle, zconfig
+from nodes.net.lifecycle import EVENT_PREFIX
 from nodes.net.output import console, write_json
 from nodes.net.runtime import NodeRuntime
 from nodes.net.zone_config import ZoneConfig
@@ -138,6 +141,26 @@ class Fleet:
             if name in self.procs:
                 self.procs[name].stop(timeout=5.0)
 
+    def alive(self) -> dict[str, bool]:
+        """Whether each process this fleet started (and did not retire) is still running."""
+        return {name: proc.returncode is None for name, proc in self.procs.items()}
+
+    def node_stats(self) -> dict[str, dict[str, Any]]:
+        """The last ``EVENT {"event": "stats", ...}`` line of each stopped node (its rejection
+        counters; see nodes.net.runtime.run_loop), by node id."""
+        stats: dict[str, dict[str, Any]] = {}
+        for name, proc in self.procs.items():
+            for line in reversed(proc.stdout_lines()):
+                if line.startswith(EVENT_PREFIX):
+                    try:
+                        record = json.loads(line[len(EVENT_PREFIX) :])
+                    except ValueError:
+                        continue
+                    if isinstance(record, dict) and record.get("event") == "stats":
+                        stats[name] = record
+                        break
+        return stats
+
     def observer_keys(self) -> keyfiles.NodeKeys:
         return keyfiles.load(self.provisioner.issue(OBSERVER_ID, "observer"))
 
@@ -160,6 +183,7 @@ class Fleet:
             "bytes": dict(view.bytes), "messages": dict(view.messages), "reason": rep["reason"],
             "advice_agree": agree, "dummy_used": rep["dummy"] is not None,
             "min_coalition": rep.get("min_coalition"), "exposed_to_base": rep.get("exposed_to_base", []),
+            "t_announce": rep.get("t_announce"), "t_end": rep.get("t_end"),
         }  # fmt: skip
 
 
@@ -214,16 +238,23 @@ def run(args: argparse.Namespace) -> int:
             fleet.start_services(min_members=len(vehicles))
             fleet.start_vehicles(vehicles)
             records = collect(fleet, observer, args.rounds, timeout)
+            alive = fleet.alive()
             fleet.stop()
     except lifecycle.Terminated:
         console.print("interrupted: stopping the fleet")
         return 130
     finally:
         fleet.stop()
+    by_node = {name: stats.get("rejected", {}) for name, stats in fleet.node_stats().items()}
+    by_node["launcher"] = dict(observer.rejected)
+    rejected: Counter[str] = Counter()
+    for counts in by_node.values():
+        rejected.update(counts)
     result = {
         "config": str(args.config), "zone": zone.zone, "period_s": period,
         "processes": dict(fleet.started_counts), "rounds": records,
         "observer_rejected": dict(observer.rejected), "wall_s": time.monotonic() - t0,
+        "rejected": dict(sorted(rejected.items())), "rejected_by_node": by_node, "alive_at_end": alive,
     }  # fmt: skip
     write_json(args.out / "fleet.json", result)
     ok = [r for r in records if r["status"] == "ok"]

@@ -22,12 +22,10 @@ from pathlib import Path
 from typing import IO, Any
 
 from mpccsas.errors import MpccsasError
-from nodes.net.lifecycle import READY_PREFIX, ExitCode, parse_ready
+from nodes.net.lifecycle import EVENT_PREFIX, READY_PREFIX, ExitCode, parse_ready
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 _STDERR_TAIL_LINES = 400
-EVENT_PREFIX = "EVENT "
-"""Prefix of machine-readable event lines a child may print after its READY line."""
 
 
 class ProcError(AssertionError):

@@ -66,6 +66,8 @@ import zenoh
 from mpccsas.errors import ConfigError, MpccsasError
 from nodes.net.zconfig import zenoh_reason
 
+EVENT_PREFIX = "EVENT "
+"""Prefix of machine-readable event lines a node may print after its READY line."""
 READY_PREFIX = "READY "
 """Prefix of the single readiness line a node prints on stdout."""
 
@@ -170,6 +172,19 @@ def ready(name: str, /, **info: Any) -> dict[str, Any]:
     sys.stdout.write(line + "\n")
     sys.stdout.flush()
     return record
+
+
+def event(name: str, /, **info: Any) -> None:
+    """Print a machine-readable ``EVENT {"event": name, **info}`` line (after READY) and flush.
+
+    Launchers read these: a node prints its rejection counters this way when it stops. A
+    closed stdout (the launcher is gone) is not an error."""
+    line = EVENT_PREFIX + json.dumps({"event": name, **info}, sort_keys=True, separators=(",", ":"))
+    try:
+        sys.stdout.write(line + "\n")
+        sys.stdout.flush()
+    except (OSError, ValueError):
+        pass
 
 
 def parse_ready(line: str) -> dict[str, Any] | None:

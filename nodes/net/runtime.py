@@ -1,32 +1,59 @@
-"""What every protocol node shares: a session, one inbox, publishing, certificates.
+"""What every protocol node shares: a session, one inbox, publishing, certificates, rejections.
 
-Zenoh callbacks run on zenoh's threads and must not call zenoh, so every callback only puts
-``(tag, key, payload, t_wall)`` on one queue; the node's main loop takes items off it, feeds the
-core's state machine and publishes what comes back. One loop per process, no locks.
+Zenoh callbacks run on zenoh's threads and must not call zenoh, so every callback only checks a
+frame's size against its key kind's limit (nodes/net/limits.py) and puts ``(tag, key, payload,
+t_wall)`` in the bounded inbox (nodes/net/inbox.py); the node's main loop takes items off it,
+feeds the core's state machine and publishes what comes back. One loop per process.
+
+Any bytes on any key: a frame is either accepted or counted as rejected by reason
+(:attr:`NodeRuntime.rejected`), and the loop goes on. An exception that escapes a handler is a
+bug: :func:`run_loop` logs it with the frame's digest, counts it as ``internal`` and goes on.
+
+Certificates: a frame from a sender whose key we lack is parked (bounded) and the certificate is
+fetched in the background, rate-limited, the first valid reply winning (a squatting queryable on
+``cert/<id>`` that never answers, or answers junk, cannot hold the fetch up while the real node
+answers); parked frames are released once the key is in. Only :meth:`NodeRuntime.ensure_keys`
+waits, for ids a verified announce names, and at most :data:`CERT_FETCH_TIMEOUT_S`.
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
-import queue
 import time
+from collections import OrderedDict, deque
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass
 from typing import Any
 
 import zenoh
 
-from mpccsas import certs
+from mpccsas import certs, codec
 from mpccsas.auth import KeyDirectory, Keyring
-from mpccsas.errors import ConfigError, MpccsasError
-from mpccsas.messages import Abort, Aggregate, Announce, Message, Result, Share
-from nodes.net import topics
+from mpccsas.errors import AuthError, CodecError, ConfigError, MpccsasError
+from mpccsas.messages import Abort, Aggregate, Announce, Message, Result, Share, valid_id
+from nodes.net import lifecycle, limits, reports, topics
+from nodes.net.inbox import Counters, Inbox, Item
 from nodes.net.keys import NodeKeys
 
 MSGPACK = zenoh.Encoding("application/msgpack")
-CERT_FETCH_TIMEOUT_S = 2.0
-CERT_RETRY_S = 5.0
+CERT_FETCH_TIMEOUT_S = 0.5
+"""How long a certificate query runs; the genuine node answers a loopback query in ~1 ms."""
+CERT_RETRY_S = (0.25, 5.0)
+"""After a fetch that found no valid certificate the same id is not asked for again for the
+first figure, doubling with each miss up to the second (a node that starts late is found
+quickly; an id nobody certified costs one fetch per 5 s at most)."""
+FETCH_RATE_PER_S = 100.0
+FETCH_BURST = 200
+MAX_INFLIGHT = 256
+MAX_WANTED = 1024
+MAX_CERT_REPLIES = 64
+"""Replies examined per fetch (each costs a signature check); a squatter's flood stops there."""
+PARK_SENDERS = 256
+PARK_PER_SENDER = 8
+LOG_FIRST = 20
+"""Rejections of one reason logged one by one; after that one line in every LOG_EVERY."""
+LOG_EVERY = 1000
 EXPRESS_ENV = "MPCCSAS_ZENOH_EXPRESS"
 """Environment variable that sets the ``express`` flag of every publisher a node declares:
 ``1``/``true``/``yes``/``on`` (the default when unset: send each message at once, no batching)
@@ -50,17 +77,11 @@ def express_from_env(environ: Mapping[str, str] = os.environ) -> bool:
     raise ConfigError(f"{EXPRESS_ENV}: must be 1/true/yes/on or 0/false/no/off, got {raw!r}")
 
 
-@dataclass(frozen=True, slots=True)
-class Item:
-    tag: str
-    key: str
-    payload: bytes
-    t_wall: float
-    kind: str = "put"  # "put" or "delete" (liveliness tokens going away)
+__all__ = ["Item", "NodeRuntime", "run_loop"]
 
 
 class NodeRuntime:
-    """The shell around one state machine: inbox, publishers, cert exchange."""
+    """The shell around one state machine: inbox, publishers, certificates, rejections."""
 
     def __init__(
         self, session: zenoh.Session, zone: str, keys: NodeKeys, log: logging.Logger, *, express: bool | None = None
@@ -72,23 +93,45 @@ class NodeRuntime:
         self.zone = zone
         self.keys = keys
         self.log = log
-        self.inbox: queue.SimpleQueue[Item] = queue.SimpleQueue()
+        self.counters = Counters()
+        self.inbox = Inbox(self.counters)
         self.directory = KeyDirectory()
         self.directory.add(keys.identity.node_id, keys.identity.public_key)
-        self.keyring = Keyring(keys.identity, self.directory)
+        self.keyring = Keyring(keys.identity, self.directory, zone)
         self.roles: dict[str, str] = {keys.identity.node_id: keys.role}  # certified role of each known id
+        self.on_admitted: Callable[[str, str], None] | None = None
+        """Called as ``(node_id, role)`` whenever a fetched certificate is admitted."""
+        self.on_missing: Callable[[str], None] | None = None
+        """Called with the id whenever a fetch ends with no valid certificate."""
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._held: list[Any] = []  # subscribers, queryables, tokens: dropped ones are undeclared
-        self.rejected = 0
-        self._cert_misses: dict[str, float] = {}  # id -> when a fetch last failed
+        self._inflight: dict[str, float] = {}  # id -> when its fetch gives up
+        self._replies: dict[str, int] = {}
+        self._wanted: deque[str] = deque()
+        self._misses: dict[str, tuple[float, float]] = {}  # id -> (no fetch before, last pause)
+        self._tokens, self._tokens_at = float(FETCH_BURST), time.monotonic()
+        self._parked_checked = 0.0
+        self._parked: OrderedDict[str, list[Item]] = OrderedDict()
+
+    @property
+    def rejected(self) -> dict[str, int]:
+        """Frames rejected so far, by reason (see README, threat model)."""
+        return self.counters.snapshot()
 
     # ---------------------------------------------------------------- wiring
-    def subscribe(self, key: str, tag: str) -> None:
-        inbox = self.inbox
+    def subscribe(self, key: str, tag: str, kind: str | None = None) -> None:
+        """Frames on ``key`` arrive as items tagged ``tag``; larger than ``kind``'s limit
+        (default: the tag's; the largest limit for a kind not in the table) they are counted
+        and dropped in the callback."""
+        inbox, counters = self.inbox, self.counters
+        cap = limits.FRAME_LIMITS.get(kind or tag, limits.ZENOH_MAX_MESSAGE_BYTES)
 
         def on_sample(sample: zenoh.Sample) -> None:
-            kind = "delete" if sample.kind == zenoh.SampleKind.DELETE else "put"
-            inbox.put(Item(tag, str(sample.key_expr), sample.payload.to_bytes(), time.time(), kind))
+            if len(sample.payload) > cap:
+                counters.add("oversize")
+                return
+            kind_ = "delete" if sample.kind == zenoh.SampleKind.DELETE else "put"
+            inbox.put_data(Item(tag, str(sample.key_expr), sample.payload.to_bytes(), time.time(), kind_))
 
         self._held.append(self.session.declare_subscriber(key, on_sample))
 
@@ -98,7 +141,7 @@ class NodeRuntime:
 
         def on_token(sample: zenoh.Sample) -> None:
             kind = "delete" if sample.kind == zenoh.SampleKind.DELETE else "put"
-            inbox.put(Item(tag, str(sample.key_expr), b"", time.time(), kind))
+            inbox.put_control(Item(tag, str(sample.key_expr), b"", time.time(), kind))
 
         self._held.append(
             self.session.liveliness().declare_subscriber(topics.member(self.zone), on_token, history=True)
@@ -118,57 +161,185 @@ class NodeRuntime:
         self._held.append(token)
 
     # ---------------------------------------------------------------- keys
-    def ensure_keys(self, ids: Iterable[str]) -> list[str]:
-        """Fetch and admit certificates for any of ``ids`` we do not know. Returns the ids
-        still unknown afterwards (not reachable, or forged certificates)."""
-        missing = [i for i in ids if i not in self.directory]
+    def knows(self, node_id: str) -> bool:
+        return node_id in self.directory
+
+    def ensure_keys(self, ids: Iterable[str], timeout: float = CERT_FETCH_TIMEOUT_S) -> list[str]:
+        """Fetch the certificates of those of ``ids`` we lack, all at once, waiting up to
+        ``timeout`` s; returns the ids still unknown (not reachable, invalid ids, or forged
+        certificates). For ids a verified message names: it bypasses the fetch rate limit."""
+        missing = [i for i in dict.fromkeys(ids) if i not in self.directory]
+        if not missing:
+            return []
         for node_id in missing:
-            for reply in self.session.get(topics.cert(self.zone, node_id), timeout=CERT_FETCH_TIMEOUT_S):
-                if reply.ok is None:
-                    continue
-                try:
-                    cert = certs.admit(
-                        self.directory, reply.ok.payload.to_bytes(), self.keys.ca_public_key, expect_id=node_id
-                    )
-                    self.roles[node_id] = cert.role
-                except MpccsasError as exc:
-                    self.log.warning("rejected certificate for %s: %s", node_id, exc)
+            if valid_id(node_id) and node_id not in self._inflight:
+                self._start_fetch(node_id)
+        deadline = time.monotonic() + timeout
+        while any(i not in self.directory and i in self._inflight for i in missing):
+            item = self.inbox.get_control(deadline - time.monotonic(), accept="_cert")
+            if item is None:
+                break
+            self._on_cert_reply(item)
         return [i for i in missing if i not in self.directory]
+
+    def request_keys(self, ids: Iterable[str]) -> None:
+        """Fetch in the background (rate-limited) the certificates of those of ``ids`` we lack."""
+        for node_id in ids:
+            if node_id in self.directory or node_id in self._inflight or not valid_id(node_id):
+                continue
+            if self._misses.get(node_id, (0.0, 0.0))[0] > time.monotonic():
+                continue
+            if node_id in self._wanted:
+                continue
+            if len(self._wanted) >= MAX_WANTED:
+                self.counters.add("fetch_queue_full")
+                continue
+            self._wanted.append(node_id)
+        self._pump_fetches()
+
+    def _pump_fetches(self) -> None:
+        now = time.monotonic()
+        for node_id in [i for i, t in self._inflight.items() if t <= now]:
+            del self._inflight[node_id]
+            self._replies.pop(node_id, None)
+            if node_id not in self.directory:
+                for item in self._parked.pop(node_id, []):
+                    self.count("unknown_sender", f"{item.tag} from {node_id}: no valid certificate", item.payload)
+                if self.on_missing is not None:
+                    self.on_missing(node_id)
+                pause = min(CERT_RETRY_S[1], 2 * self._misses.get(node_id, (0.0, CERT_RETRY_S[0] / 2))[1])
+                self._misses[node_id] = (now + pause, pause)
+                if len(self._misses) > 4 * MAX_WANTED:
+                    self._misses = {i: m for i, m in self._misses.items() if m[0] > now}
+        if self._parked and now - self._parked_checked > 0.1:
+            # Senders of parked frames whose last fetch missed are asked for again after the pause.
+            self._parked_checked = now
+            for sender in self._parked:
+                idle = sender not in self._inflight and sender not in self._wanted
+                if idle and self._misses.get(sender, (0.0, 0.0))[0] <= now and len(self._wanted) < MAX_WANTED:
+                    self._wanted.append(sender)
+        self._tokens = min(float(FETCH_BURST), self._tokens + (now - self._tokens_at) * FETCH_RATE_PER_S)
+        self._tokens_at = now
+        while self._wanted and len(self._inflight) < MAX_INFLIGHT and self._tokens >= 1.0:
+            node_id = self._wanted.popleft()
+            if node_id in self.directory or node_id in self._inflight:
+                continue
+            self._tokens -= 1.0
+            self._start_fetch(node_id)
+
+    def _start_fetch(self, node_id: str) -> None:
+        inbox, cap = self.inbox, limits.FRAME_LIMITS["cert"]
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            ok = reply.ok
+            if ok is not None and len(ok.payload) <= cap:
+                inbox.put_control(Item("_cert", node_id, ok.payload.to_bytes(), time.time()))
+
+        self._inflight[node_id] = time.monotonic() + CERT_FETCH_TIMEOUT_S
+        try:
+            self.session.get(topics.cert(self.zone, node_id), on_reply, timeout=CERT_FETCH_TIMEOUT_S,
+                             consolidation=zenoh.ConsolidationMode.NONE)  # fmt: skip
+        except zenoh.ZError as exc:  # ids are validated first: this is not the peer's doing
+            self._inflight.pop(node_id, None)
+            self.log.error("certificate query for %s failed: %s", node_id, exc)
+
+    def _on_cert_reply(self, item: Item) -> None:
+        node_id = item.key
+        if node_id in self.directory or node_id not in self._inflight:
+            return  # an extra reply to a fetch that is over: nothing to check
+        seen = self._replies[node_id] = self._replies.get(node_id, 0) + 1
+        if seen > MAX_CERT_REPLIES:
+            return
+        try:
+            cert = certs.admit(self.directory, item.payload, self.keys.ca_public_key, expect_id=node_id)
+        except MpccsasError as exc:
+            n = self.counters.add("cert_invalid")
+            if n <= LOG_FIRST or n % LOG_EVERY == 0:
+                self.log.warning("rejected certificate for %s (#%d): %s", node_id, n, codec.show(str(exc), 120))
+            return
+        del self._inflight[node_id]
+        self._replies.pop(node_id, None)
+        self.roles[node_id] = cert.role
+        parked = self._parked.pop(node_id, [])
+        if parked:
+            self.inbox.release(parked)
+        if self.on_admitted is not None:
+            self.on_admitted(node_id, cert.role)
 
     def forget(self, node_id: str) -> None:
         self.directory.remove(node_id)
         self.keyring.forget(node_id)
         self.roles.pop(node_id, None)
 
-    # ---------------------------------------------------------------- messages
-    def decode(self, item: Item) -> tuple[str, Message] | None:
-        """Authenticate a frame, fetching the sender's certificate on first contact.
-        A bad frame is logged and dropped (returns None), never raised."""
-        try:
-            sender = self.keyring.sender_of(item.payload)
-            if sender not in self.directory:
-                self._fetch_unknown(sender)
-            return self.keyring.unpack(item.payload)
-        except MpccsasError as exc:
-            self.reject(f"{item.key}: {exc}")
-            return None
-
-    def _fetch_unknown(self, sender: str) -> None:
-        """Fetch a frame sender's certificate, but not again for CERT_RETRY_S after a miss:
-        frames claiming ids nobody certified must not stall the loop on one fetch each."""
-        now = time.monotonic()
-        missed = self._cert_misses.get(sender)
-        if missed is not None and now - missed < CERT_RETRY_S:
+    def _park(self, sender: str, item: Item) -> None:
+        """Hold a frame from a sender whose key we lack until the key comes (bounded: the
+        oldest sender's frames go first)."""
+        held = self._parked.get(sender)
+        if held is None:
+            if len(self._parked) >= PARK_SENDERS:
+                _, dropped = self._parked.popitem(last=False)
+                self.counters.add("unknown_sender", len(dropped))
+            held = self._parked[sender] = []
+        if len(held) >= PARK_PER_SENDER:
+            self.counters.add("unknown_sender")
             return
-        if self.ensure_keys([sender]):
-            if len(self._cert_misses) > 4096:
-                self._cert_misses.clear()
-            self._cert_misses[sender] = now
+        held.append(item)
+        self.request_keys([sender])
 
-    def reject(self, reason: str) -> None:
-        self.rejected += 1
-        self.log.warning("rejected: %s", reason)
+    # ---------------------------------------------------------------- frames
+    def decode(self, item: Item) -> tuple[str, Message] | None:
+        """Authenticate a protocol frame: (sender, message), or None if it was rejected
+        (counted by reason) or parked until its sender's certificate arrives."""
+        try:
+            env = codec.decode_envelope(item.payload)
+        except CodecError as exc:
+            self.count("malformed", f"{item.tag}: {exc}", item.payload)
+            return None
+        if env.sender not in self.directory:
+            self._park(env.sender, item)
+            return None
+        try:
+            return self.keyring.unpack(item.payload)
+        except CodecError as exc:
+            self.count("malformed", f"{item.tag} from {env.sender}: {exc}", item.payload)
+        except AuthError as exc:
+            self.count("auth", f"{item.tag} from {env.sender}: {exc}", item.payload)
+        return None
 
+    def decode_report(self, item: Item, kind: str) -> tuple[str, dict[str, Any]] | None:
+        """Verify a signed report of ``kind`` (nodes/net/reports.py) like :meth:`decode`."""
+        try:
+            claimed = reports.claimed_sender(item.payload)
+        except CodecError as exc:
+            self.count("malformed", f"{kind}: {exc}", item.payload)
+            return None
+        if claimed not in self.directory:
+            self._park(claimed, item)
+            return None
+        try:
+            return reports.unpack(item.payload, kind, self.zone, self.directory)
+        except CodecError as exc:
+            self.count("malformed", f"{kind} from {claimed}: {exc}", item.payload)
+        except AuthError as exc:
+            self.count("auth", f"{kind} from {claimed}: {exc}", item.payload)
+        return None
+
+    def count(self, reason: str, detail: str = "", payload: bytes | None = None) -> None:
+        """Count a rejection; log the first few of each reason, then one in LOG_EVERY (a flood
+        must not become a flood of log lines). ``detail`` is cut to 200 characters."""
+        n = self.counters.add(reason)
+        if n <= LOG_FIRST or n % LOG_EVERY == 0:
+            digest = "" if payload is None else f" frame {frame_digest(payload)} ({len(payload)} B)"
+            self.log.warning("rejected (%s #%d):%s %s", reason, n, digest, codec.show(detail, 200))
+
+    def reject(self, detail: str, reason: str = "protocol") -> None:
+        """Count a message the core or a role refused (``reason`` defaults to ``protocol``)."""
+        self.count(reason, detail)
+
+    def stats(self) -> dict[str, Any]:
+        return {"rejected": self.rejected, "known_keys": len(self.directory.snapshot()), "parked": len(self._parked)}
+
+    # ---------------------------------------------------------------- sending
     def publish(self, key: str, data: bytes) -> None:
         pub = self._publishers.get(key)
         if pub is None:
@@ -177,6 +348,9 @@ class NodeRuntime:
             )
             self._publishers[key] = pub
         pub.put(data)
+
+    def publish_report(self, key: str, kind: str, body: dict[str, Any]) -> None:
+        self.publish(key, reports.pack(self.keys.identity, kind, self.zone, body))
 
     def send(self, message: Message) -> int:
         """Route a core message to its topic; returns the bytes put on the wire."""
@@ -192,16 +366,48 @@ class NodeRuntime:
         return len(data)
 
     def next_item(self, timeout: float | None) -> Item | None:
-        try:
-            return self.inbox.get(timeout=timeout)
-        except queue.Empty:
-            return None
+        """The next frame for the node (certificate replies are handled here, not returned)."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            self._pump_fetches()
+            wait = None if deadline is None else max(deadline - time.monotonic(), 0.0)
+            if self._inflight or self._wanted:
+                wait = CERT_FETCH_TIMEOUT_S if wait is None else min(wait, CERT_FETCH_TIMEOUT_S)
+            item = self.inbox.get(wait)
+            if item is None:
+                if deadline is None or time.monotonic() < deadline:
+                    continue
+                return None
+            if item.tag == "_cert":
+                self._on_cert_reply(item)
+                continue
+            return item
+
+
+def frame_digest(payload: bytes) -> str:
+    """A short hex digest that names a frame in logs without printing it."""
+    return hashlib.blake2b(payload, digest_size=6).hexdigest()
 
 
 def run_loop(rt: NodeRuntime, on_item: Callable[[Item], None], on_tick: Callable[[], float | None]) -> None:
-    """The main loop: ``on_tick`` returns how long we may wait for the next item (None: forever)."""
-    while True:
-        wait = on_tick()
-        item = rt.next_item(None if wait is None else max(wait, 0.0))
-        if item is not None:
-            on_item(item)
+    """The main loop: ``on_tick`` returns how long we may wait for the next item (None: forever).
+
+    A handler that raises anything but a stop (SystemExit, KeyboardInterrupt) is a bug: it is
+    logged with the frame's digest, counted as ``internal``, and the loop goes on. When the loop
+    ends (a stop signal) the node prints its counters as an ``EVENT {"event": "stats", ...}`` line.
+    """
+    try:
+        while True:
+            item: Item | None = None
+            try:
+                wait = on_tick()
+                item = rt.next_item(None if wait is None else max(wait, 0.0))
+                if item is not None:
+                    on_item(item)
+            except Exception:
+                n = rt.counters.add("internal")
+                where = f"{item.tag} frame {frame_digest(item.payload)}" if item is not None else "tick"
+                if n <= LOG_FIRST or n % LOG_EVERY == 0:
+                    rt.log.exception("internal error #%d handling %s; going on", n, where)
+    finally:
+        lifecycle.event("stats", **rt.stats())

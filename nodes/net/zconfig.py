@@ -35,6 +35,7 @@ from typing import Literal, get_args
 import zenoh
 
 from mpccsas.errors import ConfigError
+from nodes.net.limits import ZENOH_MAX_MESSAGE_BYTES
 
 Mode = Literal["router", "client", "peer"]
 MODES: tuple[Mode, ...] = get_args(Mode)
@@ -55,6 +56,8 @@ _FORCED: tuple[tuple[str, str], ...] = (
     ("scouting/multicast/enabled", "false"),
     ("scouting/gossip/enabled", "false"),
     ("scouting/delay", "0"),
+    # No frame of ours is larger (nodes/net/limits.py); zenoh's default would take 1 GiB.
+    ("transport/link/rx/max_message_size", str(ZENOH_MAX_MESSAGE_BYTES)),
 )
 
 

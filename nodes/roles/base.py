@@ -16,18 +16,20 @@ from pathlib import Path
 
 import numpy as np
 
+from mpccsas import codec
 from mpccsas.basestation import BaseStationMachine
 from mpccsas.errors import ConfigError, MpccsasError
 from mpccsas.events import Decided, Output, RoundFailed
 from mpccsas.graph import Digraph
 from mpccsas.messages import MESSAGE_TYPES, Announce, valid_id
-from nodes.net import lifecycle, reports, topics, zconfig
+from nodes.net import lifecycle, topics, zconfig
 from nodes.net.keys import load
 from nodes.net.runtime import Item, NodeRuntime, run_loop
 from nodes.net.zone_config import GraphConfig, ZoneConfig
 from nodes.net.zone_config import load as load_zone
 
 DEFAULT_DUMMY = "dummy"
+MAX_PENDING = 4096
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -96,6 +98,10 @@ class BaseNode:
     min_members: int
     dummy_id: str
     members: set[str] = field(default_factory=set)
+    tokens: set[str] = field(default_factory=set)
+    """Ids whose member token is present (members once their vehicle certificate is in)."""
+    pending: set[str] = field(default_factory=set)
+    """Token ids whose certificate is being fetched (a rejection is counted if none comes)."""
     next_round_at: float = 0.0
     started: bool = False
     schedule: str = "period"
@@ -131,43 +137,65 @@ class BaseNode:
 
     def _on_member(self, node_id: str, *, joined: bool) -> None:
         if not valid_id(node_id):
-            self.rt.reject(f"member token with invalid id {node_id!r}")
+            self.rt.count("bad_id", f"member token {codec.show(node_id)}")
             return
         if joined:
-            # Only vehicles are members: anyone may declare a token, and one for the dummy, the
-            # base or an observer (valid certificates, other roles) would stall every round.
-            if self.rt.ensure_keys([node_id]) or self.rt.roles.get(node_id) != "vehicle":
-                self.rt.reject(f"member {node_id}: no valid vehicle certificate; not admitted")
-                return
-            self.members.add(node_id)
-            self.rt.log.info("member %s joined (%d members)", node_id, len(self.members))
-        else:
-            if node_id not in self.members:
-                return  # a token we never admitted went away: membership did not change
-            self.members.discard(node_id)
-            self.rt.forget(node_id)
-            self.rt.log.info("member %s left (%d members)", node_id, len(self.members))
-            self._emit(self.machine.member_left(node_id, time.monotonic()))
+            self.tokens.add(node_id)
+            if self.rt.knows(node_id):
+                self._admit(node_id, self.rt.roles.get(node_id, ""))
+            else:
+                # In the background: a token for an id nobody certified must not stall the loop.
+                if len(self.pending) < MAX_PENDING:
+                    self.pending.add(node_id)
+                self.rt.request_keys([node_id])
+            return
+        self.tokens.discard(node_id)
+        if node_id not in self.members:
+            return  # a token we never admitted went away: membership did not change
+        self.members.discard(node_id)
+        self.rt.forget(node_id)
+        self.rt.log.info("member %s left (%d members)", node_id, len(self.members))
+        self._emit(self.machine.member_left(node_id, time.monotonic()))
+        self._membership_changed()
+
+    def _admit(self, node_id: str, role: str) -> None:
+        """A certificate came in: a token holder with a vehicle certificate becomes a member."""
+        self.pending.discard(node_id)
+        if node_id not in self.tokens or node_id in self.members:
+            return
+        # Only vehicles are members: anyone may declare a token, and one for the dummy, the
+        # base or an observer (valid certificates, other roles) would stall every round.
+        if role != "vehicle":
+            self.rt.count("role", f"member {node_id}: no valid vehicle certificate; not admitted (a {role} node)")
+            return
+        self.members.add(node_id)
+        self.rt.log.info("member %s joined (%d members)", node_id, len(self.members))
+        self._membership_changed()
+
+    def _uncertified(self, node_id: str) -> None:
+        if node_id in self.pending:
+            self.pending.discard(node_id)
+            self.rt.count("unknown_sender", f"member {node_id}: no valid vehicle certificate; not admitted")
+
+    def _membership_changed(self) -> None:
         if self.schedule == "period":
             self.next_round_at = time.monotonic()  # membership changed: a round at once
 
     def _on_graph(self, item: Item) -> None:
-        """A V2V graph snapshot from the bridge, signed by a CA-certified node."""
-        try:
-            claimed, _ = reports.unpack(item.payload)
-            self.rt.ensure_keys([claimed])
-            _, body = reports.unpack(item.payload, self.rt.directory)
-            out, epoch, members = body["out"], body["epoch"], body["members"]
-            if type(epoch) is not int or type(out) is not dict or type(members) is not list:
-                raise ConfigError("graph: needs int 'epoch', map 'out' and list 'members'")
-        except (MpccsasError, KeyError) as exc:
-            self.rt.reject(f"graph: {exc}")
+        """A V2V graph snapshot, signed by the zone's SUMO bridge (role ``bridge``)."""
+        decoded = self.rt.decode_report(item, "graph")
+        if decoded is None:
             return
+        sender, body = decoded
+        if self.rt.roles.get(sender) != "bridge":
+            self.rt.count("role", f"graph from {sender}, a {self.rt.roles.get(sender)} node")
+            return
+        epoch = body["epoch"]
         if epoch <= self.bridge_epoch and self.bridge_graph is not None:
-            self.rt.reject(f"graph: stale epoch {epoch} (have {self.bridge_epoch})")
+            self.rt.count("stale", f"graph: epoch {epoch} (have {self.bridge_epoch})")
             return
-        self.bridge_graph = {str(k): [str(x) for x in v] for k, v in out.items() if isinstance(v, list)}
-        self.bridge_members = {str(m) for m in members}
+        self.bridge_graph = {k: list(v) for k, v in body["out"].items()}
+        self.bridge_members = set(body["members"])
         self.bridge_epoch = epoch
         if self.schedule == "step":
             self.step_pending = True
@@ -214,7 +242,7 @@ class BaseNode:
         try:
             outputs = self.machine.start_round(members, graph, now, epoch=self.bridge_epoch)
         except MpccsasError as exc:
-            self.rt.log.error("cannot start a round: %s", exc)
+            self.rt.log.error("cannot start a round: %s", codec.show(str(exc), 200))
             return
         self.timing = _Timing(time.time(), self.bridge_epoch, round_id=rid, coalitions=self._coalitions())
         self._emit(outputs)
@@ -254,7 +282,7 @@ class BaseNode:
             "min_coalition": min(self.timing.coalitions.values(), default=0),
             "exposed_to_base": sorted(v for v, n in self.timing.coalitions.items() if n <= 1),
         }  # fmt: skip
-        self.rt.publish(topics.report(self.rt.zone), reports.pack(self.rt.keys.identity, body))
+        self.rt.publish_report(topics.report(self.rt.zone), "report", body)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -278,6 +306,9 @@ def run(args: argparse.Namespace) -> int:
             )  # fmt: skip
             rt.subscribe(topics.aggregate(zone.zone), "aggregate")
             rt.subscribe(topics.graph(zone.zone), "graph")
+            rt.on_admitted = node._admit
+            rt.on_missing = node._uncertified
+            rt.request_keys([args.dummy_id])
             rt.serve_certificate()
             rt.watch_members()
             lifecycle.ready("base", id=keys.identity.node_id, zone=zone.zone)

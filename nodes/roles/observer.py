@@ -12,14 +12,13 @@ latency measurements leave it off.
 from __future__ import annotations
 
 import time
-from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import Any
 
 from mpccsas import codec
 from mpccsas.errors import MpccsasError
 from mpccsas.messages import Kind
-from nodes.net import reports, topics
+from nodes.net import topics
 from nodes.net.runtime import Item, NodeRuntime
 
 BYTE_CLASS = {Kind.SHARE: "shares", Kind.AGGREGATE: "aggregates", Kind.ANNOUNCE: "control",
@@ -68,12 +67,16 @@ class Observer:
         self.sniff = sniff
         self.last_announced = -1
         self.rounds: dict[int, RoundView] = {}
-        self.rejected: defaultdict[str, int] = defaultdict(int)
         if sniff:
             rt.subscribe(f"{topics.zone_root(rt.zone)}/**", "zone")
         else:
             rt.subscribe(topics.report(rt.zone), "report")
             rt.subscribe(topics.advice(rt.zone), "advice")
+
+    @property
+    def rejected(self) -> dict[str, int]:
+        """What the observer refused, by reason (its runtime's counters)."""
+        return self.rt.rejected
 
     def view(self, round_id: int) -> RoundView:
         v = self.rounds.get(round_id)
@@ -90,7 +93,11 @@ class Observer:
             if item is None:
                 return got
             got = True
-            self.handle(item)
+            try:
+                self.handle(item)
+            except Exception:  # a bug, not the peer's doing: count it, keep observing
+                self.rt.counters.add("internal")
+                self.rt.log.exception("observer: internal error on a %s frame", item.tag)
             if time.monotonic() >= deadline:
                 return got
 
@@ -107,7 +114,7 @@ class Observer:
                 round_id = self.last_announced if env.kind is Kind.AGGREGATE else (
                     codec.decode_body(env.kind, env.body).round_id)  # fmt: skip
             except MpccsasError:
-                self.rejected["malformed"] += 1
+                self.rt.count("malformed")
                 return
             if env.kind is Kind.ANNOUNCE:
                 self.last_announced = max(self.last_announced, round_id)
@@ -116,26 +123,30 @@ class Observer:
             v.bytes[cls] += len(item.payload)
             v.messages[cls] += 1
         elif what in ("report", "advice"):
-            try:
-                claimed, _ = reports.unpack(item.payload)
-                self.rt.ensure_keys([claimed])
-                sender, body = reports.unpack(item.payload, self.rt.directory)
-            except MpccsasError as exc:
-                self.rejected[what] += 1
-                self.rt.log.warning("observer rejected %s: %s", what, exc)
+            decoded = self.rt.decode_report(item, what)
+            if decoded is None:
                 return
-            if what == "report" and sender == self.base_id:
-                v = self.view(int(body["r"]))
+            sender, body = decoded
+            if what == "report" and sender == self.base_id and self.rt.roles.get(sender) == "base":
+                v = self.view(body["r"])
                 v.report = body
                 v.reported_at = time.monotonic()
                 if not self.sniff:
-                    v.bytes["aggregates"] = int(body.get("aggregate_bytes", 0))
-                    v.bytes["control"] = int(body.get("control_bytes", 0))
+                    v.bytes["aggregates"] = _count(body, "aggregate_bytes")
+                    v.bytes["control"] = _count(body, "control_bytes")
                     v.messages["aggregates"] = len(body["members"]) + (1 if body.get("dummy") else 0)
                     v.messages["control"] = 2 if body["status"] in ("ok", "aborted") else 0
-            elif what == "advice" and sender == topics.last_chunk(item.key):
-                v = self.view(int(body["r"]))
+            elif what == "advice" and sender == topics.last_chunk(item.key) and self.rt.roles.get(sender) == "vehicle":
+                v = self.view(body["r"])
                 if sender not in v.advice and not self.sniff:
-                    v.bytes["shares"] += int(body.get("share_bytes", 0))
-                    v.messages["shares"] += int(body.get("share_count", 0))
+                    v.bytes["shares"] += _count(body, "share_bytes")
+                    v.messages["shares"] += _count(body, "share_count")
                 v.advice[sender] = body
+            else:
+                self.rt.count("role", f"{what} from {sender} on {item.key}")
+
+
+def _count(body: dict[str, Any], key: str) -> int:
+    """An optional non-negative int field of a verified report (0 if absent or malformed)."""
+    value = body.get(key, 0)
+    return value if type(value) is int and value >= 0 else 0

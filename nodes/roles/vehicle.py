@@ -15,10 +15,10 @@ from pathlib import Path
 
 from mpccsas.errors import ConfigError, MpccsasError
 from mpccsas.events import Advice, Output, Rejected, RoundFailed
-from mpccsas.messages import MESSAGE_TYPES, Announce, Message, Share
+from mpccsas.messages import MESSAGE_TYPES, Abort, Announce, Message, Result, Share
 from mpccsas.sharing import bytes_source
 from mpccsas.vehicle import ParticipantMachine, VehicleMachine
-from nodes.net import lifecycle, reports, topics, zconfig
+from nodes.net import lifecycle, topics, zconfig
 from nodes.net.keys import load
 from nodes.net.runtime import Item, NodeRuntime, run_loop
 from nodes.roles.models import resolve_model
@@ -58,12 +58,16 @@ class ParticipantNode:
         if decoded is None:
             return
         sender, message = decoded
-        if isinstance(message, Announce):
-            # Keys of everyone we exchange shares with, before the machine needs them.
+        if isinstance(message, (Announce, Result, Abort)) and self.rt.roles.get(sender) != "base":
+            self.rt.count("role", f"{type(message).__name__} from {sender}, a {self.rt.roles.get(sender)} node")
+            return
+        if isinstance(message, Announce) and sender == self.base_id:
+            # Keys of everyone we exchange shares with, before the machine needs them (ids a
+            # signed announce names: worth a short wait; a stranger's frames never are).
             peers = [*message.in_of(self.me), *dict(message.graph).get(self.me, ())]
             missing = self.rt.ensure_keys(peers)
             if missing:
-                self.rt.log.warning("round %d: no certificate for %s", message.round_id, missing)
+                self.rt.log.warning("round %d: no certificate for %s", message.round_id, missing[:5])
         self.feed(message, sender, item.t_wall)
 
     def feed(self, message: Message, sender: str, t_wall: float) -> None:
@@ -80,7 +84,7 @@ class ParticipantNode:
                 count, size = self.shares_put.pop(o.round_id, (0, 0))
                 body = {"r": o.round_id, "speed": o.speed_kmh, "idx": o.grid_index, "t": t_wall,
                         "share_count": count, "share_bytes": size}  # fmt: skip
-                self.rt.publish(topics.advice(self.rt.zone, self.me), reports.pack(self.rt.keys.identity, body))
+                self.rt.publish_report(topics.advice(self.rt.zone, self.me), "advice", body)
             elif isinstance(o, RoundFailed):
                 self.rt.log.info("round %d failed: %s", o.round_id, o.reason)
             elif isinstance(o, Rejected):
@@ -113,8 +117,9 @@ def serve(args: argparse.Namespace, role: str, make_machine: MachineFactory) -> 
         with lifecycle.open_session(config) as session:
             rt = NodeRuntime(session, args.zone, keys, log)
             node = ParticipantNode(rt, make_machine(rt, args), args.base_id)
-            rt.subscribe(topics.base_broadcasts(args.zone), "base")
+            rt.subscribe(topics.base_broadcasts(args.zone), "base", kind="announce")
             rt.subscribe(topics.share(args.zone, node.me), "share")
+            rt.request_keys([args.base_id])
             rt.serve_certificate()
             if role == "vehicle":
                 # After the certificate queryable: whoever sees the token can fetch our key.

@@ -24,9 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from mpccsas.errors import ConfigError, MpccsasError
+from mpccsas.errors import ConfigError
 from mpccsas.v2v import v2v_graph, zone_members
-from nodes.net import lifecycle, reports, topics, zconfig
+from nodes.net import lifecycle, topics, zconfig
 from nodes.net.keys import load
 from nodes.net.output import write_json
 from nodes.net.runtime import Item, NodeRuntime
@@ -129,12 +129,11 @@ class Bridge:
         # Participants: opted-in cars on the road that have not passed the zone yet (checked in).
         participants = {v: t for v, t, x in zip(state.ids, state.type_ids, state.x_m, strict=True)
                         if flags.get(v) and x < cov_end}  # fmt: skip
-        ident = self.rt.keys.identity
         positions = {"epoch": epoch, "t": state.time_s, "participants": participants,
                      "x": dict(zip(state.ids, state.x_m.tolist(), strict=True))}  # fmt: skip
-        self.rt.publish(topics.positions(self.rt.zone), reports.pack(ident, positions))
+        self.rt.publish_report(topics.positions(self.rt.zone), "positions", positions)
         body = {"epoch": epoch, "t": state.time_s, "members": zone, "out": {k: list(v) for k, v in graph.items()}}
-        self.rt.publish(topics.graph(self.rt.zone), reports.pack(ident, body))
+        self.rt.publish_report(topics.graph(self.rt.zone), "graph", body)
 
     def pump(self, timeout: float, *, until_first: bool = False) -> None:
         """Take reports and advice off the inbox for up to ``timeout`` s; with ``until_first``,
@@ -156,17 +155,17 @@ class Bridge:
 
     def _on_item(self, item: Item) -> None:
         assert self.rt is not None
-        try:
-            claimed, _ = reports.unpack(item.payload)
-            self.rt.ensure_keys([claimed])
-            sender, body = reports.unpack(item.payload, self.rt.directory)
-        except MpccsasError as exc:
-            self.rt.reject(f"{item.key}: {exc}")
+        decoded = self.rt.decode_report(item, item.tag)
+        if decoded is None:
             return
-        if item.tag == "report" and sender == self.base_id:
-            self.reports[int(body["epoch"])] = body
-        elif item.tag == "advice" and sender == topics.last_chunk(item.key):
-            self.advice[sender] = (int(body["r"]), float(body["speed"]))
+        sender, body = decoded
+        role = self.rt.roles.get(sender)
+        if item.tag == "report" and sender == self.base_id and role == "base":
+            self.reports[body["epoch"]] = body
+        elif item.tag == "advice" and sender == topics.last_chunk(item.key) and role == "vehicle":
+            self.advice[sender] = (body["r"], body["speed"])
+        else:
+            self.rt.count("role", f"{item.tag} from {sender}, a {role} node, on {item.key}")
 
     def wait_round(self, epoch: int) -> dict[str, Any] | None:
         """Lockstep: wait for this epoch's final report (ok or empty), then its members' advice."""

@@ -331,6 +331,7 @@ def _inject(args: argparse.Namespace) -> int:
 
     from mpccsas import certs, codec
     from mpccsas.auth import Identity, KeyDirectory, Keyring
+    from mpccsas.binding import Binding
     from mpccsas.errors import MpccsasError
     from mpccsas.messages import Abort, Aggregate, Announce, Kind, Result, Share, Vector
     from nodes.net import lifecycle, reports, topics, zconfig
@@ -413,13 +414,17 @@ def _inject(args: argparse.Namespace) -> int:
         directory.add(BASE_ID, base_key)
         zeros = Vector.of(np.zeros(current.grid_m, dtype=np.uint64))
 
+        ad = codec.announce_digest(current)
+
         def sealed_share(identity: Identity, round_id: int) -> bytes:
-            ring = Keyring(identity, directory)
-            sealed = ring.seal(victim, round_id, codec.encode_vector(zeros))
+            ring = Keyring(identity, directory, zone)
+            sealed = ring.seal(
+                Binding("share", zone, round_id, identity.node_id, victim, ad), codec.encode_vector(zeros)
+            )
             return ring.pack(Share(round_id, identity.node_id, victim, sealed))
 
         def signed(identity: Identity, message: Any) -> bytes:
-            return Keyring(identity, directory).pack(message)
+            return Keyring(identity, directory, zone).pack(message)
 
         share_key, agg_key = topics.share(zone, victim), topics.aggregate(zone)
         ann_key, res_key = topics.announce(zone), topics.result(zone)
@@ -446,18 +451,19 @@ def _inject(args: argparse.Namespace) -> int:
             # round and only then refused; see the test module for why the tests do not send one.)
             ("share forged key, far future round", share_key, TARGET_VICTIM, sealed_share(impostor, r + 100)),
             ("aggregate forged key", agg_key, TARGET_BASE,
-             signed(impostor, Aggregate(r, in_neighbour, zeros, BASE_ID))),
+             signed(impostor, Aggregate(r, in_neighbour, zeros, BASE_ID, ad))),
             ("announce forged key", ann_key, TARGET_PARTICIPANTS, signed(fake_base, next_announce)),
-            ("result forged key", res_key, TARGET_PARTICIPANTS, signed(fake_base, Result(r, 0, current.members))),
+            ("result forged key", res_key, TARGET_PARTICIPANTS, signed(fake_base, Result(r, 0, current.members, ad))),
             ("abort forged key", res_key, TARGET_PARTICIPANTS, signed(fake_base, Abort(r, "forged"))),
             ("share from a key not in the CA", share_key, TARGET_VICTIM, sealed_share(rogue, r)),
             ("aggregate from a key not in the CA", agg_key, TARGET_BASE,
-             signed(rogue, Aggregate(r, ROGUE_ID, zeros, BASE_ID))),
+             signed(rogue, Aggregate(r, ROGUE_ID, zeros, BASE_ID, ad))),
             ("announce from a key not in the CA", ann_key, TARGET_PARTICIPANTS, signed(rogue, next_announce)),
             ("report forged key", topics.report(zone), TARGET_OBSERVER,
-             reports.pack(fake_base, {"r": r, "status": "ok", "members": [], "reason": "", "idx": 0})),
+             reports.pack(fake_base, "report", zone,
+                          {"r": r, "status": "ok", "members": [], "reason": "", "idx": 0, "epoch": 0})),
             ("advice forged key", topics.advice(zone, in_neighbour), TARGET_OBSERVER,
-             reports.pack(impostor, {"r": r, "speed": 5.0, "idx": 0, "t": time.time()})),
+             reports.pack(impostor, "advice", zone, {"r": r, "speed": 5.0, "idx": 0, "t": time.time()})),
         ]  # fmt: skip
         for _, key, _, data in payloads:
             sent_payloads.add(data)

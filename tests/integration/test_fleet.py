@@ -11,6 +11,7 @@ and scans /proc to check that nothing is left behind.
 from __future__ import annotations
 
 import json
+import re
 import signal
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -154,6 +155,19 @@ def reordered_genuine(line: str, replayed_round: int | None = None) -> bool:
     return ", sender=base," in line and (replayed_round is None or f"(round={replayed_round}," not in line)
 
 
+def after_the_run(line: str, last_round: int) -> bool:
+    """A rejection of a genuine node's message while the fleet was being stopped: of a round
+    just after the last one the driver saw (members leaving abort the round, the next one
+    starts), or a late frame of a member that already left (its key forgotten). The attack's
+    frames from members' ids carry keys that are known, so they are never ``unknown_sender``."""
+    genuine = (*CASE1_IDS, "base", harness.DUMMY_ID)
+    match = re.search(r"\(round=(\d+), sender=([A-Za-z0-9_.-]+),", line)
+    if match is not None and last_round < int(match.group(1)) <= last_round + 64 and match.group(2) in genuine:
+        return True
+    late = re.search(r"unknown_sender .* from ([A-Za-z0-9_.-]+): no valid certificate", line)
+    return late is not None and late.group(1) in genuine
+
+
 def log_lines(out: Path, node: str, needle: str) -> list[str]:
     return [line for line in (out / "logs" / f"{node}.log").read_text().splitlines() if needle in line]
 
@@ -284,20 +298,22 @@ def test_bad_messages_are_rejected_and_change_no_result(procs: ProcSet, run: Fle
 
     # Every payload was rejected, and logged, by every node it was addressed to.
     want = harness.expected_rejections(sent, VICTIM, PARTICIPANTS)
-    lines = {node: [line for line in log_lines(out, node, "rejected: ")
-                    if not reordered_genuine(line, report["replayed_round"])] for node in want}  # fmt: skip
+    last = max(r["round"] for r in records)
+    lines = {node: [line for line in log_lines(out, node, "rejected (")
+                    if not reordered_genuine(line, report["replayed_round"]) and not after_the_run(line, last)]
+             for node in want}  # fmt: skip
     got = {node: len(found) for node, found in lines.items()}
     assert got == want, {node: lines[node] for node in want if got[node] != want[node]}
     base_log = (out / "logs" / "base.log").read_text()
     for rogue in harness.TOKEN_IDS:
-        assert f"rejected: member {rogue}: no valid vehicle certificate; not admitted" in base_log
+        assert f"member {rogue}: no valid vehicle certificate; not admitted" in base_log
     # The rogue's certificate was fetched (it was served) and refused as not from the fleet CA.
     assert report["cert_queries"] >= 1
     assert "rejected certificate for mallory" in base_log
     assert log_lines(out, VICTIM, "rejected certificate for mallory")
     # The launcher's observer refused the forged report and advice, and counted the garbage.
     rejected = harness.one_event(driver, "done")["observer_rejected"]
-    assert rejected.get("report", 0) >= 1 and rejected.get("advice", 0) >= 1, rejected
+    assert rejected.get("auth", 0) >= 2, rejected  # the forged report and the forged advice
     assert rejected.get("malformed", 0) >= 8, rejected
     assert_all_stopped(driver, run.pgids)
 

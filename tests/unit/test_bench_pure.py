@@ -7,6 +7,7 @@ from collections import Counter
 
 import pytest
 
+from mpccsas.binding import NO_DIGEST, Binding
 from mpccsas.errors import ConfigError
 from nodes.bench import fleet as bench_fleet
 from nodes.bench import micro as bench_micro
@@ -42,7 +43,8 @@ def test_share_frame_payload_is_the_papers_152_bytes_for_m19() -> None:
     for s in by_m.values():
         parts = ("vector_codec_bytes", "sealing_bytes", "share_body_codec_bytes", "envelope_bytes")
         assert s["payload_bytes"] + sum(s[p] for p in parts) == s["frame_bytes"]
-        assert s["sealing_bytes"] == 8 + 24 + 16  # round-id prefix, nonce, MAC
+        header = Binding("share", "zone-0", 1, "R004-1", "R005-1", NO_DIGEST).encode()
+        assert s["sealing_bytes"] == len(header) + 24 + 16  # binding header, nonce, MAC
 
 
 def _round(p50: float, samples: list[float]) -> dict[str, object]:

@@ -53,17 +53,50 @@ def test_key_files_are_private_and_load(tmp_path: Path) -> None:
         keys.load(tmp_path / "missing.key")
 
 
-def test_signed_reports_reject_tampering() -> None:
+ADVICE = {"r": 3, "speed": 69.5, "idx": 40, "t": 1.5}
+
+
+def test_signed_reports_reject_tampering_and_other_kinds_or_zones() -> None:
     ident = Identity.generate("base")
     d = KeyDirectory()
     d.add("base", ident.public_key)
-    data = reports.pack(ident, {"r": 3, "status": "ok"})
-    assert reports.unpack(data, d) == ("base", {"r": 3, "status": "ok"})
-    tampered = data.replace(b"ok", b"no")
+    data = reports.pack(ident, "advice", "z", ADVICE)
+    assert reports.unpack(data, "advice", "z", d) == ("base", ADVICE)
+    tampered = data.replace(b"speed", b"spEed")
     with pytest.raises(AuthError):
-        reports.unpack(tampered, d)
+        reports.unpack(tampered, "advice", "z", d)
+    with pytest.raises(AuthError, match="bad signature"):
+        reports.unpack(data, "graph", "z", d)  # an advice never verifies as a graph
+    with pytest.raises(AuthError, match="bad signature"):
+        reports.unpack(data, "advice", "y", d)  # nor in another zone
     with pytest.raises(CodecError):
-        reports.unpack(b"garbage", d)
+        reports.unpack(b"garbage", "advice", "z", d)
+
+
+@pytest.mark.parametrize(
+    "body",
+    [{}, {"speed": 69.5, "idx": 40, "t": 1.5}, {**ADVICE, "r": True}, {**ADVICE, "r": -1}, {**ADVICE, "speed": "x"},
+     {**ADVICE, "speed": float("nan")}, {**ADVICE, "idx": 2.0}],
+)  # fmt: skip
+def test_a_signed_report_that_breaks_its_schema_is_refused(body: dict[str, object]) -> None:
+    """A signer's bad body is refused at decoding, so no reader meets a KeyError or a wrong type."""
+    ident = Identity.generate("R004-1")
+    d = KeyDirectory()
+    d.add("R004-1", ident.public_key)
+    with pytest.raises(CodecError):
+        reports.unpack(reports.pack(ident, "advice", "z", body), "advice", "z", d)
+
+
+def test_graph_reports_check_epochs_and_ids() -> None:
+    ident = Identity.generate("bridge")
+    d = KeyDirectory()
+    d.add("bridge", ident.public_key)
+    good = {"epoch": 3, "out": {"a": ["b"]}, "members": ["a", "b"]}
+    assert reports.unpack(reports.pack(ident, "graph", "z", good), "graph", "z", d)[1] == good
+    for bad in ({**good, "epoch": -1}, {**good, "epoch": 2**63}, {**good, "members": ["a//b"]},
+                {**good, "out": {"a": "b"}}, {**good, "out": {"*": ["b"]}}):  # fmt: skip
+        with pytest.raises(CodecError):
+            reports.unpack(reports.pack(ident, "graph", "z", bad), "graph", "z", d)
 
 
 def test_shipped_configs_load() -> None:

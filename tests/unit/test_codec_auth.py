@@ -11,10 +11,12 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from mpccsas import codec
+from mpccsas import binding, codec
 from mpccsas.auth import Identity, KeyDirectory, Keyring
+from mpccsas.binding import Binding
 from mpccsas.errors import AuthError, CodecError
 from mpccsas.messages import (
+    PROTOCOL_VERSION,
     Abort,
     Aggregate,
     Announce,
@@ -39,12 +41,14 @@ def announce(**over: object) -> Announce:
     return Announce(**fields)  # type: ignore[arg-type]
 
 
+AD = codec.announce_digest(announce())
+
 SAMPLES: list[Message] = [
     announce(),
     Share(3, "a", "b", b"\x01" * 40),
-    Aggregate(3, "a", Vector.of(np.arange(10, dtype=np.uint64)), "base"),
-    Aggregate(3, "a", Vector.of(np.linspace(0, 1, 10)), "base"),
-    Result(3, 4, ("a", "b")),
+    Aggregate(3, "a", Vector.of(np.arange(10, dtype=np.uint64)), "base", AD),
+    Aggregate(3, "a", Vector.of(np.linspace(0, 1, 10)), "base", AD),
+    Result(3, 4, ("a", "b"), AD),
     Abort(3, "member left"),
 ]
 
@@ -59,13 +63,13 @@ def _body(msg: Message) -> dict[str, object]:
     return msgpack.unpackb(codec.encode_body(msg))  # type: ignore[no-any-return]
 
 
-def _frame(kind: str, body: dict[str, object], version: int = 1) -> bytes:
+def _frame(kind: str, body: dict[str, object], version: int = PROTOCOL_VERSION) -> bytes:
     return msgpack.packb({"v": version, "k": kind, "f": "a", "b": msgpack.packb(body), "s": b""})  # type: ignore[no-any-return]
 
 
 def test_rejects_wrong_version() -> None:
     with pytest.raises(CodecError, match="version"):
-        codec.decode_message(_frame("result", _body(SAMPLES[4]), version=2))
+        codec.decode_message(_frame("result", _body(SAMPLES[4]), version=1))
 
 
 def test_rejects_unknown_kind_and_garbage() -> None:
@@ -82,9 +86,9 @@ def test_rejects_missing_and_extra_keys(msg: Message) -> None:
     kind = codec.decode_envelope(codec.encode_message(msg, "a")).kind.value
     for key in body:
         short = {k: v for k, v in body.items() if k != key}
-        with pytest.raises(CodecError, match="missing"):
+        with pytest.raises(CodecError, match=f"missing .*{key}"):
             codec.decode_message(_frame(kind, short))
-    with pytest.raises(CodecError, match="unexpected"):
+    with pytest.raises(CodecError, match="wrong keys"):
         codec.decode_message(_frame(kind, {**body, "zz": 1}))
 
 
@@ -129,7 +133,7 @@ def _keyrings() -> dict[str, Keyring]:
     ids = {n: Identity.generate(n) for n in ("a", "b", "base")}
     for n, i in ids.items():
         d.add(n, i.public_key)
-    return {n: Keyring(i, d) for n, i in ids.items()}
+    return {n: Keyring(i, d, "z") for n, i in ids.items()}
 
 
 def test_signatures_and_sealing() -> None:
@@ -142,9 +146,19 @@ def test_signatures_and_sealing() -> None:
     forged = codec.encode_envelope(env.kind, env.sender, env.body[:-1] + bytes([env.body[-1] ^ 1]), env.signature)
     with pytest.raises(AuthError, match="bad signature"):
         k["a"].unpack(forged)
-    impostor = codec.encode_envelope(Kind.RESULT, "base", env.body, k["b"].identity.sign(env.body))
+    impostor = codec.encode_envelope(Kind.RESULT, "base", env.body, k["b"].sign(Kind.RESULT, env.body))
     with pytest.raises(AuthError, match="bad signature"):
         k["a"].unpack(impostor)
+    # the base's signature over the same bytes as another kind, or in another zone, is refused
+    as_abort = codec.encode_envelope(Kind.ABORT, "base", env.body, env.signature)
+    with pytest.raises((AuthError, CodecError)):
+        k["a"].unpack(as_abort)
+    other_zone = Keyring(k["a"].identity, k["a"].directory, "y")
+    with pytest.raises(AuthError, match="bad signature"):
+        other_zone.unpack(k["base"].pack(res))
+    bare = codec.encode_envelope(Kind.RESULT, "base", env.body, k["base"].identity.sign(env.body))
+    with pytest.raises(AuthError, match="bad signature"):
+        k["a"].unpack(bare)  # a signature without the kind-and-zone context
     # an aggregate is sealed to the base station: opaque on the wire, only the base opens it
     agg = SAMPLES[2]
     frame = k["a"].pack(agg)
@@ -160,26 +174,63 @@ def test_signatures_and_sealing() -> None:
     # b seals an aggregate that claims to come from a
     claims_a = dataclasses.replace(agg, sender="a")
     body = codec.encode_body(claims_a)
-    sealed_by_b = bytes(k["b"]._box("base").encrypt(body))
+    bound = Binding("aggregate", "z", 3, "b", "base", AD)
+    sealed_by_b = k["b"].seal(bound, body)
     with pytest.raises(AuthError, match="body sender"):
         k["base"].unpack(codec.encode_envelope(Kind.AGGREGATE, "b", sealed_by_b, b""))
+    # an aggregate whose binding names another round than its body
+    wrong_round = k["a"].seal(Binding("aggregate", "z", 4, "a", "base", AD), body)
+    with pytest.raises(AuthError, match="disagree"):
+        k["base"].unpack(codec.encode_envelope(Kind.AGGREGATE, "a", wrong_round, b""))
     # unknown sender
-    stranger = Keyring(Identity.generate("zed"), KeyDirectory())
+    stranger = Keyring(Identity.generate("zed"), KeyDirectory(), "z")
     with pytest.raises(AuthError, match="unknown"):
         k["base"].unpack(stranger.pack(dataclasses.replace(SAMPLES[5])))
 
 
-def test_sealed_share_opens_only_for_recipient_and_round() -> None:
+def _share(round_id: int = 7, sender: str = "a", recipient: str = "b", zone: str = "z") -> Binding:
+    return Binding("share", zone, round_id, sender, recipient, AD)
+
+
+def test_sealed_share_opens_only_for_recipient_round_zone_and_announce() -> None:
     k = _keyrings()
-    sealed = k["a"].seal("b", 7, b"secret vector")
+    sealed = k["a"].seal(_share(), b"secret vector")
     assert b"secret vector" not in sealed
-    assert k["b"].unseal("a", 7, sealed) == b"secret vector"
-    with pytest.raises(AuthError, match="another round"):
-        k["b"].unseal("a", 8, sealed)
+    assert k["b"].unseal(_share(), sealed) == b"secret vector"
+    with pytest.raises(AuthError, match="another round_id"):
+        k["b"].unseal(_share(round_id=8), sealed)
+    with pytest.raises(AuthError, match="another announce"):
+        k["b"].unseal(dataclasses.replace(_share(), announce=b"\x07" * 32), sealed)
+    assert k["b"].unseal(dataclasses.replace(_share(), announce=b"\x07" * 32), sealed, check_announce=False)
+    with pytest.raises(AuthError, match="another zone"):
+        Keyring(k["b"].identity, k["b"].directory, "y").unseal(_share(zone="y"), sealed)
+    with pytest.raises(AuthError, match="another kind"):
+        k["b"].unseal(dataclasses.replace(_share(), kind="aggregate"), sealed)
     with pytest.raises(AuthError):
-        k["base"].unseal("a", 7, sealed)  # not the recipient
+        k["base"].unseal(_share(recipient="base"), sealed)  # not the recipient
     with pytest.raises(AuthError):
-        k["b"].unseal("base", 7, sealed)  # wrong claimed sender
+        k["b"].unseal(_share(sender="base"), sealed)  # wrong claimed sender
+    with pytest.raises(AuthError, match="only as ourselves"):
+        k["a"].seal(_share(sender="b", recipient="a"), b"x")
+
+
+def test_reflected_share_does_not_open_at_its_sender() -> None:
+    """crypto_box(a, b) == crypto_box(b, a): the header, not the key, says who sealed for whom."""
+    k = _keyrings()
+    sealed = k["a"].seal(_share(sender="a", recipient="b"), b"a's share for b")
+    assert k["a"]._box("b").decrypt(sealed)  # the box alone opens at a: the attack's premise
+    with pytest.raises(AuthError, match="another sender"):
+        k["a"].unseal(_share(sender="b", recipient="a"), sealed)
+
+
+@given(st.binary(max_size=300))
+def test_binding_split_takes_any_bytes(data: bytes) -> None:
+    try:
+        bound, rest = binding.split(binding.DOMAIN + data)
+    except AuthError:
+        return
+    if bound.kind in binding.SEAL_KINDS and all(0 < len(f) < 256 for f in (bound.zone, bound.sender, bound.recipient)):
+        assert bound.encode() + rest == binding.DOMAIN + data
 
 
 def test_key_directory_refuses_key_change() -> None:

@@ -8,7 +8,9 @@ from collections import deque
 import numpy as np
 import pytest
 
+from mpccsas import codec
 from mpccsas.basestation import BaseStationMachine, RoundParams
+from mpccsas.binding import NO_DIGEST, Binding
 from mpccsas.emissions import TABLE_I, CallableCost
 from mpccsas.errors import LocalProtocolError, MpccsasError, RemoteProtocolError
 from mpccsas.events import Advice, Phase, RoundFailed
@@ -156,7 +158,7 @@ def test_stale_duplicate_and_foreign_messages() -> None:
     with pytest.raises(RemoteProtocolError, match="stale"):
         parts["b"].handle(share, 0.0, "a")
     with pytest.raises(RemoteProtocolError, match="not from the base"):
-        va.handle(Result(a2.round_id, 0, a2.members), 0.0, "b")
+        va.handle(Result(a2.round_id, 0, a2.members, codec.announce_digest(a2)), 0.0, "b")
 
 
 def test_early_share_is_buffered_until_its_announce() -> None:
@@ -174,17 +176,18 @@ def _drive(machine, phase, a: Announce, krs, *, dummy: bool = False):  # type: i
     me = machine.node_id
     sender = a.in_of(me)[0]
     vec = Vector.of(np.zeros(a.grid_m, np.uint64))
-    from mpccsas import codec
+    ad = codec.announce_digest(a)
 
     def share() -> Share:
-        return Share(a.round_id, sender, me, krs[sender].seal(me, a.round_id, codec.encode_vector(vec)))
+        bound = Binding("share", a.zone, a.round_id, sender, me, ad)
+        return Share(a.round_id, sender, me, krs[sender].seal(bound, codec.encode_vector(vec)))
 
     if phase is not Phase.IDLE:
         machine.handle(a, 0.0, "base")
     if phase in (Phase.AWAITING_RESULT, Phase.DONE):
         machine.handle(share(), 0.0, sender)
     if phase is Phase.DONE:
-        machine.handle(Result(a.round_id, 1, a.members), 0.0, "base")
+        machine.handle(Result(a.round_id, 1, a.members, ad), 0.0, "base")
     if phase is Phase.ABORTED:
         machine.handle(Abort(a.round_id, "x"), 0.0, "base")
     import dataclasses
@@ -194,8 +197,8 @@ def _drive(machine, phase, a: Announce, krs, *, dummy: bool = False):  # type: i
     return {
         "announce": fresh_announce,
         "share": share(),
-        "aggregate": Aggregate(a.round_id, sender, vec, "base"),
-        "result": Result(a.round_id, 2, a.members),
+        "aggregate": Aggregate(a.round_id, sender, vec, "base", ad),
+        "result": Result(a.round_id, 2, a.members, ad),
         "abort": Abort(a.round_id, "y"),
     }
 
@@ -233,9 +236,10 @@ def test_base_phase_message_matrix(phase: Phase, kind: str) -> None:
     a = None
     if phase is not Phase.IDLE:
         a = _announce_for(base, ids)
+    ad = codec.announce_digest(a) if a is not None else NO_DIGEST
     if phase is Phase.DONE:
-        base.handle(Aggregate(a.round_id, "a", vec, "base"), 0.0, "a")  # type: ignore[union-attr]
-        base.handle(Aggregate(a.round_id, "b", vec, "base"), 0.0, "b")  # type: ignore[union-attr]
+        base.handle(Aggregate(a.round_id, "a", vec, "base", ad), 0.0, "a")  # type: ignore[union-attr]
+        base.handle(Aggregate(a.round_id, "b", vec, "base", ad), 0.0, "b")  # type: ignore[union-attr]
     if phase is Phase.ABORTED:
         base.member_left("a", 0.0)
     assert base.phase is phase
@@ -243,8 +247,8 @@ def test_base_phase_message_matrix(phase: Phase, kind: str) -> None:
     fresh = {
         "announce": a or _announce_for(BaseStationMachine("base", RoundParams()), ids),
         "share": Share(rid, "a", "base", b"x"),
-        "aggregate": Aggregate(rid, "a", Vector.of(np.ones(8, np.uint64)), "base"),
-        "result": Result(rid, 0, tuple(ids)),
+        "aggregate": Aggregate(rid, "a", Vector.of(np.ones(8, np.uint64)), "base", ad),
+        "result": Result(rid, 0, tuple(ids), ad),
         "abort": Abort(rid, "x"),
     }
     before = base.snapshot()
@@ -322,7 +326,8 @@ def test_a_forged_early_share_cannot_take_the_real_ones_place() -> None:
     link, base, parts = build(fleet, RoundParams(), dummy=False)
     a = _announce_for(base, ["a", "b"])
     real = next(m for m in parts["a"].handle(a, 0.0, "base") if isinstance(m, Share))
-    forged = Share(a.round_id, "a", "b", link.keyrings["dummy"].seal("b", a.round_id, b"\x00" * 40))
+    bound = Binding("share", a.zone, a.round_id, "dummy", "b", codec.announce_digest(a))
+    forged = Share(a.round_id, "a", "b", link.keyrings["dummy"].seal(bound, b"\x00" * 40))
     with pytest.raises(RemoteProtocolError, match="early share rejected"):
         parts["b"].handle(forged, 0.0, "a")  # before b saw the announce
     assert parts["b"].handle(real, 0.0, "a") == []  # the real one is still buffered
@@ -339,3 +344,32 @@ def test_the_bases_abort_after_our_own_deadline_is_accepted_quietly() -> None:
     assert parts["a"].handle(Abort(a.round_id, "deadline passed"), 2.2, "base") == []  # a repeat
     with pytest.raises(RemoteProtocolError, match="conflicts"):
         parts["a"].handle(Abort(a.round_id, "something else"), 2.3, "base")
+
+
+def test_reflected_shares_never_change_the_advice() -> None:
+    """The router re-wraps every share a -> b as a share "from b" on a's key, ahead of the
+    genuine one (crypto_box's key is the same both ways): each is refused, the round is right."""
+    fleet = [(f"{t}-1", TABLE_I[t]) for t in TABLE_I]
+    ids = [v for v, _ in fleet]
+    want = grid_optimum([m for _, m in fleet], SpeedGrid())[0]
+    for seed in range(5):
+        _, base, parts = build(fleet, RoundParams(), seed=seed, dummy=False, shuffle=False)
+        complete = Digraph.from_edges(ids, {v: [u for u in ids if u != v] for v in ids})
+        (a,) = [m for m in base.start_round(ids, complete, 0.0) if isinstance(m, Announce)]
+        shares: list[Share] = []
+        for v in ids:
+            shares += [m for m in parts[v].handle(a, 0.0, "base") if isinstance(m, Share)]
+        refused = 0
+        aggregates: list[Aggregate] = []
+        for s in shares:
+            reflected = Share(s.round_id, s.recipient, s.sender, s.sealed)
+            try:
+                parts[s.sender].handle(reflected, 0.0, s.recipient)
+            except RemoteProtocolError:
+                refused += 1
+            aggregates += [m for m in parts[s.recipient].handle(s, 0.0, s.sender) if isinstance(m, Aggregate)]
+        assert refused == len(shares)
+        outputs = [o for agg in aggregates for o in base.handle(agg, 0.0, agg.sender)]
+        (result,) = [o for o in outputs if isinstance(o, Result)]
+        advice = [o for v in ids for o in parts[v].handle(result, 0.0, "base") if isinstance(o, Advice)]
+        assert {adv.grid_index for adv in advice} == {want}

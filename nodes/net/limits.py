@@ -1,0 +1,39 @@
+"""How large a frame on each key kind may be: one table, checked before anything is decoded.
+
+Every subscriber callback looks up its key kind here and drops (and counts) a larger frame
+before it is copied into the node's inbox; zenoh's own receive limit
+(``transport/link/rx/max_message_size``) is set to :data:`ZENOH_MAX_MESSAGE_BYTES` so a frame
+larger than any kind's limit never leaves the link layer. The figures follow from the core's
+maxima (messages.MAX_MEMBERS ids, MAX_GRID grid points, codec.MAX_FRAME_BYTES).
+"""
+
+from __future__ import annotations
+
+from mpccsas.codec import MAX_FRAME_BYTES, MAX_VECTOR_BYTES
+
+_KIB = 1024
+_MIB = 1024 * _KIB
+
+FRAME_LIMITS: dict[str, int] = {
+    # protocol frames (codec envelopes)
+    "announce": MAX_FRAME_BYTES,  # MAX_MEMBERS ids and their out-neighbours
+    "result": 512 * _KIB,  # the member list
+    "share": MAX_VECTOR_BYTES + 4 * _KIB,  # one sealed vector, its header and envelope
+    "aggregate": MAX_VECTOR_BYTES + 4 * _KIB,
+    # signed reports (nodes/net/reports.py)
+    "graph": 2 * _MIB,
+    "positions": 2 * _MIB,
+    "report": 64 * _KIB,
+    "advice": 4 * _KIB,
+    # certificates (mpccsas/certs.py: id, role, 32-byte key, 64-byte signature)
+    "cert": 1 * _KIB,
+}
+"""Largest accepted frame, in bytes, by key kind."""
+
+ZENOH_MAX_MESSAGE_BYTES = max(FRAME_LIMITS.values())
+"""zenoh's per-message receive limit on every node's links (zenoh's default is 1 GiB)."""
+
+
+def limit(kind: str) -> int:
+    """The frame limit of ``kind`` (KeyError for a kind nobody subscribes to: a bug)."""
+    return FRAME_LIMITS[kind]
