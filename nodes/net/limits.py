@@ -4,15 +4,20 @@ Every subscriber callback looks up its key kind here and drops (and counts) a la
 before it is copied into the node's inbox; zenoh's own receive limit
 (``transport/link/rx/max_message_size``) is set to :data:`ZENOH_MAX_MESSAGE_BYTES` so a frame
 larger than any kind's limit never leaves the link layer. The figures follow from the core's
-maxima (messages.MAX_MEMBERS ids, MAX_GRID grid points, codec.MAX_FRAME_BYTES).
+maxima (messages.MAX_MEMBERS ids, MAX_GRID grid points, codec.MAX_FRAME_BYTES); they are
+written out rather than imported so that the router, which needs only this table, does not
+import numpy (whose threads start at import, before the router masks its stop signals).
+tests/unit/test_layers.py checks them against the core.
 """
 
 from __future__ import annotations
 
-from mpccsas.codec import MAX_FRAME_BYTES, MAX_VECTOR_BYTES
-
 _KIB = 1024
 _MIB = 1024 * _KIB
+MAX_FRAME_BYTES = 4 * _MIB
+"""= mpccsas.codec.MAX_FRAME_BYTES."""
+MAX_VECTOR_BYTES = 8 * 10_000
+"""= mpccsas.codec.MAX_VECTOR_BYTES (8 bytes per grid point, messages.MAX_GRID points)."""
 
 FRAME_LIMITS: dict[str, int] = {
     # protocol frames (codec envelopes)

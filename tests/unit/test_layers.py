@@ -105,3 +105,12 @@ def test_the_checker_sees_relative_and_lazy_imports() -> None:
     assert "nodes.launch.fleet" in targets
     assert "nodes.roles.base.run" in targets
     assert "nodes.net.topics" in targets
+
+
+def test_frame_limits_match_the_core() -> None:
+    from mpccsas import codec
+    from nodes.net import limits
+
+    assert limits.MAX_FRAME_BYTES == codec.MAX_FRAME_BYTES
+    assert limits.MAX_VECTOR_BYTES == codec.MAX_VECTOR_BYTES
+    assert limits.ZENOH_MAX_MESSAGE_BYTES >= max(limits.FRAME_LIMITS.values())
