@@ -113,4 +113,4 @@ def test_frame_limits_match_the_core() -> None:
 
     assert limits.MAX_FRAME_BYTES == codec.MAX_FRAME_BYTES
     assert limits.MAX_VECTOR_BYTES == codec.MAX_VECTOR_BYTES
-    assert limits.ZENOH_MAX_MESSAGE_BYTES >= max(limits.FRAME_LIMITS.values())
+    assert max(limits.FRAME_LIMITS.values()) <= limits.ZENOH_MAX_MESSAGE_BYTES
