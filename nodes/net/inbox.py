@@ -3,11 +3,13 @@
 Three lanes, served in this order: ``ready`` (frames the loop parked earlier and now releases:
 their sender's key arrived), ``control`` (liveliness changes and certificate replies: small,
 never held up behind bulk traffic) and ``data`` (every subscribed frame). The data lane is
-bounded with back-pressure: when it is full a callback waits up to ``block_s`` for room (zenoh's
-receive thread then slows the link, and a router drops what a DROP publisher, such as a
-flooder, sends) before it drops the frame and counts it. Nothing is dropped in favour of junk
-that is already queued: frames are served in arrival order, and a frame that is rejected costs
-the loop microseconds.
+bounded in items and bytes, with back-pressure: when it is full the callback waits for room, so
+zenoh's receive thread stops reading the link and the router holds what is sent to this node
+(our publishers use BLOCK, so the router waits for room rather than dropping a genuine frame; a
+flooder that publishes with DROP loses its own frames). Only after ``block_s`` without room is a
+frame dropped and counted (``inbox_full``): a loop that is stuck, not one that is busy. Nothing
+already queued is dropped in favour of junk: frames are served in arrival order, and a frame
+that is rejected costs the loop microseconds.
 
 :class:`Counters` is the thread-safe tally of rejections by reason that every node reports.
 """
@@ -20,8 +22,9 @@ from collections import Counter, deque
 from dataclasses import dataclass
 
 DATA_MAX = 4096
+DATA_MAX_BYTES = 64 * 1024 * 1024
 CONTROL_MAX = 8192
-BLOCK_S = 0.05
+BLOCK_S = 5.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -56,24 +59,32 @@ class Counters:
 
 
 class Inbox:
-    def __init__(self, counters: Counters, *, data_max: int = DATA_MAX, control_max: int = CONTROL_MAX,
-                 block_s: float = BLOCK_S) -> None:  # fmt: skip
+    def __init__(self, counters: Counters, *, data_max: int = DATA_MAX, data_max_bytes: int = DATA_MAX_BYTES,
+                 control_max: int = CONTROL_MAX, block_s: float = BLOCK_S) -> None:  # fmt: skip
         self._counters = counters
         self._cond = threading.Condition()
         self._ready: deque[Item] = deque()
         self._control: deque[Item] = deque()
         self._data: deque[Item] = deque()
-        self._data_max, self._control_max, self._block_s = data_max, control_max, block_s
+        self._data_bytes = 0
+        self._data_max, self._data_max_bytes = data_max, data_max_bytes
+        self._control_max, self._block_s = control_max, block_s
+
+    def _room(self, size: int) -> bool:
+        if not self._data:
+            return True  # one frame always fits (each is within its kind's limit)
+        return len(self._data) < self._data_max and self._data_bytes + size <= self._data_max_bytes
 
     def put_data(self, item: Item) -> bool:
-        """From a callback thread: queue a frame, waiting briefly for room. False if dropped."""
+        """From a callback thread: queue a frame, waiting for room (back-pressure). False if
+        there was none for ``block_s`` and the frame was dropped."""
+        size = len(item.payload)
         with self._cond:
-            if len(self._data) >= self._data_max:
-                self._cond.wait_for(lambda: len(self._data) < self._data_max, timeout=self._block_s)
-                if len(self._data) >= self._data_max:
-                    self._counters.add("inbox_full")
-                    return False
+            if not self._room(size) and not self._cond.wait_for(lambda: self._room(size), timeout=self._block_s):
+                self._counters.add("inbox_full")
+                return False
             self._data.append(item)
+            self._data_bytes += size
             self._cond.notify_all()
         return True
 
@@ -104,6 +115,7 @@ class Inbox:
                     if q:
                         item: Item = q.popleft()
                         if q is self._data:
+                            self._data_bytes -= len(item.payload)
                             self._cond.notify_all()  # room for a waiting callback
                         return item
                 remaining = None if deadline is None else deadline - time.monotonic()
