@@ -1,0 +1,451 @@
+"""A hostile zenoh client that floods every key of a zone for the length of a fleet run.
+
+    python -m tests.integration.flood --connect EP --zone Z --ids ID,ID,... --per-kind N \\
+        --out FILE.json [--base-id base] [--duration S] [--wait-s S] [--seed S] [--families F,...]
+
+One client session (``nodes.net.zconfig``; signals and the READY line from ``nodes.net.lifecycle``).
+Before READY it subscribes to ``mpccsas/<zone>/**`` (remote origin only: not its own frames) and
+from then on keeps genuine frames for mutation and replay, and **reflects** every genuine share
+the moment it is captured: A -> B is re-wrapped as B -> A (``from``/``to`` swapped in the body,
+``f`` in the envelope, ``sealed`` and any other key kept) and put on A's key at real-time
+priority, racing B's genuine share to A. It waits (at most ``--wait-s``) until the fleet runs (a
+genuine announce after a genuine advice: a round completed, so the members hold each other's
+certificates), declares two queryables on ``mpccsas/<zone>/cert/*``, one holding every query open
+without a reply (a certificate fetch waits for its whole timeout), one replying junk certificates,
+and then for ``--duration`` seconds, evenly paced:
+
+- puts ``--per-kind`` hostile frames on each key kind of :data:`KINDS` (share and advice keys:
+  the ``--ids`` and fresh random ids), each of a family of :data:`FAMILIES`, among them a few
+  scheduled huge (< 8 MiB) and oversized (> 8 MiB) ones per kind (:data:`SCHEDULED`);
+- declares member liveliness tokens for :data:`TOKENS` fresh ids, each undeclared after
+  :data:`TOKEN_HOLD_S`.
+
+Squatting only once the fleet runs is deliberate: from READY (``--squat-at-ready``), before the
+members have each other's certificates, no round ever completes (zenoh's default reply
+consolidation keeps one reply per key, and the junk certificate often beats the genuine one).
+
+Every put uses congestion control DROP: on a congested link the attacker, not the victims, loses
+frames. At the end (done, or SIGTERM) it writes ``--out``: ``{"sent": {kind: n}, "families":
+{family: n}, "reflections": n, "replays": n, "tokens": n, "squat_queries_seen": n, ...}``, exit 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import queue
+import random
+import string
+import sys
+import time
+from collections import Counter, deque
+from collections.abc import Sequence
+from itertools import islice, product
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import zenoh
+
+from nodes.net import lifecycle, topics, zconfig
+from nodes.net.output import write_json
+
+KINDS = ("announce", "result", "share", "aggregate", "graph", "report", "advice", "positions")
+REPORT_KINDS = frozenset({"graph", "report", "advice", "positions"})
+"""Kinds framed as signed reports ``{"f", "b", "s"}`` (nodes/net/reports.py), not protocol envelopes."""
+FAMILIES = {"random": 3, "mixed_keys": 2, "deep": 1, "bad_id": 2, "bad_sig": 3, "bad_body": 2, "mutated": 2,
+            "replay": 1}  # fmt: skip
+"""Paced families and their weights."""
+SCHEDULED = ("huge", "huge", "oversized")
+"""Frames of these families per kind, spread over the run: a handful, not thousands."""
+ALL_FAMILIES = (*FAMILIES, "huge", "oversized")
+FRAME_LIMIT = 8 * 1024 * 1024
+"""The codec's frame limit: huge frames stay just under it, oversized ones go over."""
+DEPTH = 10_000
+REPLAY_AGE_S = 3.0
+TOKENS = 300
+TOKEN_HOLD_S = 2.0
+BATCH = 8
+"""Frames put between two looks at the inbox, so a captured share is reflected at once."""
+BAD_IDS = ("a//b", "*", "$*", "**", "x" * 10240, "véhicule-1", "車両", "\U0001f697", "a b", "", "a?b", "a#b",
+           "\x00", "-" * 65, "../base", "a/b")  # fmt: skip
+DROP = zenoh.CongestionControl.DROP
+
+
+def _pack(obj: Any) -> bytes:
+    return bytes(msgpack.packb(obj, use_bin_type=True))
+
+
+def _peek(data: bytes) -> tuple[dict[Any, Any], dict[Any, Any]] | None:
+    """A captured frame's outer map and decoded body, or None (a sealed body, or not msgpack)."""
+    try:
+        outer = msgpack.unpackb(data, raw=False)
+        if type(outer) is not dict or type(outer.get("b")) is not bytes:
+            return None
+        body = msgpack.unpackb(outer["b"], raw=False)
+    except (ValueError, TypeError):  # msgpack's decode errors are ValueErrors
+        return None
+    return (outer, body) if type(body) is dict else None
+
+
+def _huge() -> list[bytes]:
+    """A 1.3M-key map (7.2 MiB) and a 6M-element array (5.7 MiB): under FRAME_LIMIT, slow to decode."""
+    n, m = 1_300_000, 6_000_000
+    keys = ("".join(p) for size in range(1, 5) for p in product(string.ascii_letters + string.digits, repeat=size))
+    entries = (bytes([0xA0 | len(k)]) + k.encode() + b"\x00" for k in islice(keys, n))
+    return [b"".join([b"\xdf", n.to_bytes(4, "big"), *entries]), b"\xdd" + m.to_bytes(4, "big") + b"\xc0" * m]
+
+
+class Flood:
+    """The attacker's state: captures, counters, held queries and tokens; one main loop drives it
+    (zenoh callbacks only put on :attr:`inbox`)."""
+
+    def __init__(self, session: zenoh.Session, args: argparse.Namespace) -> None:
+        self.session, self.zone, self.base_id = session, str(args.zone), str(args.base_id)
+        self.ids: list[str] = [i for i in args.ids.split(",") if i]
+        self.rng = random.Random(args.seed)
+        self.inbox: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
+        self.captured: dict[str, deque[tuple[float, str, bytes]]] = {k: deque(maxlen=256) for k in KINDS}
+        self.round_id, self.running = 0, False  # running: an announce after an advice
+        self.sent, self.families, self.counts, self.seen = (
+            Counter[str](),
+            Counter[str](),
+            Counter[str](),
+            Counter[str](),
+        )
+        self.held_queries: deque[zenoh.Query] = deque(maxlen=100_000)
+        self.tokens: deque[tuple[float, zenoh.LivelinessToken]] = deque()
+        self.publishers: dict[str, zenoh.Publisher] = {}
+        z = self.zone
+        self.keys = {"announce": topics.announce(z), "result": topics.result(z), "aggregate": topics.aggregate(z),
+                     "graph": topics.graph(z), "report": topics.report(z),
+                     "positions": topics.positions(z)}  # fmt: skip
+        self.big: list[bytes] = []
+        self._held: list[Any] = []  # subscriber and queryables: dropped ones are undeclared
+        self.t_flood = (0.0, 0.0)  # wall-clock start and end of the flood proper
+
+    def declare(self, *, squat: bool) -> None:
+        """The capturing subscriber, or (``squat``) the two certificate queryables."""
+        inbox, certs = self.inbox, topics.cert(self.zone)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            inbox.put(("frame", (str(sample.key_expr), sample.payload.to_bytes())))
+
+        def on_squat(query: zenoh.Query) -> None:
+            inbox.put(("squat", query))
+
+        def on_junk(query: zenoh.Query) -> None:
+            inbox.put(("junk", query))
+
+        if squat:
+            self._held += [
+                self.session.declare_queryable(certs, on_squat),
+                self.session.declare_queryable(certs, on_junk),
+            ]
+        else:
+            every = f"{topics.zone_root(self.zone)}/**"
+            self._held.append(self.session.declare_subscriber(every, on_sample, allowed_origin=zenoh.Locality.REMOTE))
+
+    def release(self) -> None:
+        """Let held queries and tokens go (undeclared) while the session is still open."""
+        self.held_queries.clear()
+        self.tokens.clear()
+
+    # ------------------------------------------------------------ what comes in
+    def drain(self, timeout: float) -> None:
+        try:
+            item = self.inbox.get(timeout=timeout) if timeout > 0 else self.inbox.get_nowait()
+            for _ in range(4096):
+                self.handle(*item)
+                item = self.inbox.get_nowait()
+        except queue.Empty:
+            return
+
+    def handle(self, tag: str, value: Any) -> None:
+        if tag == "squat":
+            self.counts["squat_queries_seen"] += 1
+            self.held_queries.append(value)  # never answered: the querier waits for its timeout
+        elif tag == "junk":
+            for _ in range(self.rng.randint(1, 2)):
+                try:
+                    value.reply(value.key_expr, self.junk_cert(str(value.key_expr).rsplit("/", 1)[-1]))
+                    self.counts["junk_cert_replies"] += 1
+                except zenoh.ZError:
+                    self.counts["reply_errors"] += 1
+        else:
+            key, data = value
+            parts = key.split("/")[2:]
+            kind = parts[1] if parts[:1] == ["base"] and len(parts) > 1 else (parts[0] if parts else "")
+            if kind in KINDS:
+                self.capture(kind, key, data)
+
+    def capture(self, kind: str, key: str, data: bytes) -> None:
+        self.seen[kind] += 1
+        self.captured[kind].append((time.monotonic(), key, data))
+        peeked = _peek(data)
+        if kind == "announce" and peeked is not None and type(peeked[1].get("r")) is int:
+            self.round_id = max(self.round_id, peeked[1]["r"])
+            self.running = self.running or self.seen["advice"] > 0
+        elif kind == "share" and peeked is not None:
+            env, body = peeked
+            a, b = body.get("from"), body.get("to")
+            if type(a) is str and type(b) is str:  # A -> B goes back to A as B -> A, as fast as we can
+                frame = _pack({**env, "f": b, "b": _pack({**body, "from": b, "to": a})})
+                if self.put("share", topics.share(self.zone, a), frame, "reflection", urgent=True):
+                    self.counts["reflections"] += 1
+
+    # ------------------------------------------------------------ what goes out
+    def put(self, kind: str, key: str, data: bytes, family: str, *, urgent: bool = False) -> bool:
+        try:
+            if urgent:
+                self.session.put(key, data, congestion_control=DROP, priority=zenoh.Priority.REAL_TIME, express=True)
+            elif key in self.publishers or len(self.publishers) < 64:
+                if key not in self.publishers:
+                    self.publishers[key] = self.session.declare_publisher(key, congestion_control=DROP)
+                self.publishers[key].put(data)
+            else:
+                self.session.put(key, data, congestion_control=DROP)
+        except zenoh.ZError:  # e.g. a key made of an id that is no key expression
+            self.counts["put_errors"] += 1
+            return False
+        self.sent[kind] += 1
+        self.families[family] += 1
+        self.counts["bytes"] += len(data)
+        return True
+
+    def fresh_id(self) -> str:
+        return f"m{self.rng.getrandbits(48):012x}"
+
+    def genuine_id(self) -> str:
+        return self.rng.choice([*self.ids, self.base_id])
+
+    def key(self, kind: str, target: str) -> str:
+        if kind in ("share", "advice"):
+            return (topics.share if kind == "share" else topics.advice)(self.zone, target)
+        return self.keys[kind]
+
+    def body(self, kind: str, sender: str, target: str) -> dict[str, Any]:
+        """A plausible body of ``kind``, so decoders get past their first checks."""
+        r, ids, now = max(self.round_id + self.rng.randrange(-2, 4), 0), sorted(self.ids), time.time()
+        if kind == "announce":
+            return {"r": r, "z": self.zone, "base": self.base_id, "mem": ids, "g": {v: [u for u in ids if u != v]
+                    for v in ids}, "dummy": None, "lo": 5.0, "hi": 140.0, "m": 100, "ar": "ring", "fb": 16,
+                    "mask": "affine", "a": 1.0, "b": 0.0, "to": 2.0, "ep": 0, "cb": 1e9}  # fmt: skip
+        if kind == "result":
+            return {"r": r, "why": "flood"} if self.rng.random() < 0.25 else {"r": r, "idx": 0, "mem": ids}
+        if kind == "share":
+            return {"r": r, "from": sender, "to": target, "sealed": self.rng.randbytes(840)}
+        if kind == "aggregate":
+            return {"r": r, "from": sender, "to": self.base_id, "vec": {"dt": "<u8", "n": 100, "d": bytes(800)}}
+        if kind == "report":
+            return {"r": r, "status": "ok", "members": ids, "reason": "", "idx": 0, "t_announce": now, "t_end": now,
+                    "M": 100, "dummy": None, "min_coalition": 1, "exposed_to_base": []}  # fmt: skip
+        if kind == "advice":
+            return {"r": r, "speed": 5.0, "idx": 0, "t": now, "share_count": 0, "share_bytes": 0}
+        if kind == "graph":
+            return {"epoch": 2**62, "t": 0.0, "members": ids, "out": {v: ids for v in ids}}
+        return {"epoch": 2**62, "t": 0.0, "participants": {v: "car" for v in ids}, "x": {v: 0.0 for v in ids}}
+
+    def wrap(self, kind: str, sender: Any, body: Any) -> bytes:
+        """A frame of ``kind`` from ``sender``: body bytes (or an object, packed), a random signature
+        (none for shares and aggregates, which are sealed, not signed)."""
+        raw = body if isinstance(body, bytes) else _pack(body)
+        sig = b"" if kind in ("share", "aggregate") else self.rng.randbytes(64)
+        if kind in REPORT_KINDS:
+            return _pack({"f": sender, "b": raw, "s": sig})
+        wire = "abort" if isinstance(body, dict) and "why" in body else kind
+        return _pack({"v": 1, "k": wire, "f": sender, "b": raw, "s": sig})
+
+    def old_frame(self, kind: str, min_age: float) -> tuple[str, str, bytes] | None:
+        """(kind, key, bytes) of a genuine frame captured ``min_age`` s ago or more, of ``kind`` if any."""
+        now = time.monotonic()
+        for k in (kind, *self.rng.sample(KINDS, len(KINDS))):
+            aged = [(key, data) for t, key, data in self.captured[k] if now - t >= min_age]
+            if aged:
+                return (k, *self.rng.choice(aged))
+        return None
+
+    def build(self, kind: str, family: str, key: str, target: str) -> tuple[str, bytes, str]:
+        """One paced frame: (key, payload, family actually used)."""
+        rng = self.rng
+        if family in ("mutated", "replay"):
+            found = self.old_frame(kind, REPLAY_AGE_S if family == "replay" else 0.0)
+            if found is None:
+                family = "random"  # nothing captured yet
+            else:
+                own, data = (found[1] if found[0] == kind else key), found[2]
+                if family == "replay":
+                    self.counts["replays"] += 1
+                    return own, data, family
+                if rng.random() < 0.5 and len(data) > 1:
+                    return own, data[: rng.randrange(1, len(data))], family
+                bit = rng.randrange(8 * len(data))
+                return own, data[: bit // 8] + bytes([data[bit // 8] ^ (1 << bit % 8)]) + data[bit // 8 + 1 :], family
+        if family == "random":
+            return key, rng.randbytes(rng.randrange(0, 4096)), family
+        if family == "mixed_keys":
+            sender = self.genuine_id()
+            if rng.random() < 0.5:
+                return key, self.wrap(kind, sender, {**self.body(kind, sender, target), "zz": 1, b"yy": 2}), family
+            outer: dict[Any, Any] = {"f": sender, "b": b"", "s": b"", "zz": 1, b"yy": 2}
+            return key, _pack(outer if kind in REPORT_KINDS else {"v": 1, "k": kind, **outer}), family
+        if family == "deep":
+            nest = rng.choice([b"\x91" * DEPTH, b"\x81\xa1a" * DEPTH, b"\xdd\x00\x00\x00\x01" * DEPTH]) + b"\xc0"
+            return key, nest if rng.random() < 0.5 else self.wrap(kind, self.genuine_id(), nest), family
+        if family == "bad_id":
+            bad = rng.choice(BAD_IDS)
+            frame = self.wrap(kind, bad, self.body(kind, bad, bad if rng.random() < 0.5 else target))
+            return (self.key(kind, bad) if rng.random() < 0.3 else key), frame, family
+        if family == "bad_sig":  # mostly fresh ids (a certificate fetch each), some impersonations
+            sender = self.fresh_id() if rng.random() < 0.7 else self.genuine_id()
+            body = rng.randbytes(900) if kind == "aggregate" else self.body(kind, sender, target)
+            return key, self.wrap(kind, sender, body), family
+        if family == "bad_body":
+            sender = self.genuine_id()
+            body = self.body(kind, sender, target)
+            body[rng.choice(sorted(body))] = rng.choice(
+                [True, None, -1, 2**64 - 1, 1.5, "x", b"x", [], {}, "x" * 10**5]
+            )
+            if rng.random() < 0.3:
+                body.pop(rng.choice(sorted(body)))
+            return key, self.wrap(kind, sender, rng.choice([body, [body], 7, "body"])), family
+        if family == "oversized":
+            junk = rng.randbytes(FRAME_LIMIT + (1 << 20))
+            return key, junk if rng.random() < 0.5 else self.wrap(kind, self.genuine_id(), junk), family
+        which = rng.randrange(len(self.big) + 1)  # huge: a big map, a big array, or a 4 MiB body
+        big = self.big[which] if which < len(self.big) else self.wrap(kind, self.genuine_id(), rng.randbytes(4 << 20))
+        return key, big, family
+
+    def junk_cert(self, asked: str) -> bytes:
+        rng = self.rng
+        pk, sig = rng.randbytes(32), rng.randbytes(64)
+        return rng.choice([
+            rng.randbytes(200),
+            _pack({"v": 1, "id": asked, "role": "vehicle", "pk": pk, "sig": sig}),  # not signed by the fleet CA
+            _pack({"v": 1, "id": "mallory", "role": "vehicle", "pk": pk, "sig": sig}),  # another id
+            _pack({"v": 1, "id": asked, b"role": "vehicle", "pk": pk, "sig": sig, "zz": 1}),  # mixed keys
+            _pack({"v": True, "id": asked, "role": "base", "pk": 1, "sig": None}),
+            b"\x91" * DEPTH + b"\xc0",
+        ])  # fmt: skip
+
+    def send(self, kind: str, family: str) -> None:
+        target = self.rng.choice(self.ids) if self.rng.random() < 0.7 else self.fresh_id()
+        key = self.key(kind, target)
+        own, data, used = self.build(kind, family, key, target)
+        if not self.put(kind, own, data, used) and own != key:
+            self.put(kind, key, data, used)
+
+    # ------------------------------------------------------------ the run
+    def wait_for_rounds(self, wait_s: float) -> None:
+        deadline = time.monotonic() + wait_s
+        while not self.running and time.monotonic() < deadline:
+            self.drain(0.1)
+
+    def plan(self, per_kind: int, allowed: set[str]) -> list[tuple[str, str]]:
+        names = [f for f in FAMILIES if f in allowed]
+        families = self.rng.choices(names, [FAMILIES[f] for f in names], k=per_kind * len(KINDS))
+        plan = [(kind, families[j * len(KINDS) + k]) for j in range(per_kind) for k, kind in enumerate(KINDS)]
+        for k, kind in enumerate(KINDS):  # the scheduled frames, spread over the run, kinds staggered
+            for s, family in enumerate(SCHEDULED):
+                if family in allowed:
+                    plan[(per_kind * (s + 1) // (len(SCHEDULED) + 1) + 37 * k) % per_kind * len(KINDS) + k] = (
+                        kind,
+                        family,
+                    )
+        return plan
+
+    def tokens_tick(self, elapsed: float, duration: float, declared: int) -> int:
+        now = time.monotonic()
+        while self.tokens and now - self.tokens[0][0] > TOKEN_HOLD_S:
+            self.tokens.popleft()  # dropped: undeclared
+        while declared < TOKENS and declared <= TOKENS * elapsed / duration:
+            declared += 1
+            odd = ["*", "**", f"véhicule-{declared}", "x" * 300, self.base_id, *self.ids]
+            node_id = self.rng.choice(odd) if declared % 25 == 0 else self.fresh_id()
+            try:
+                self.tokens.append((now, self.session.liveliness().declare_token(topics.member(self.zone, node_id))))
+                self.counts["tokens"] += 1
+            except zenoh.ZError:
+                self.counts["token_errors"] += 1
+        return declared
+
+    def run(self, per_kind: int, duration: float, allowed: set[str]) -> None:
+        plan = self.plan(per_kind, allowed)
+        start, t0, i, declared = time.time(), time.monotonic(), 0, 0
+        while i < len(plan):
+            self.drain(min(max(t0 + duration * i / len(plan) - time.monotonic(), 0.0), 0.02))
+            declared = self.tokens_tick(time.monotonic() - t0, duration, declared)
+            for _ in range(BATCH):
+                if i >= len(plan) or t0 + duration * i / len(plan) > time.monotonic():
+                    break
+                self.send(*plan[i])
+                i += 1
+        self.t_flood = (start, time.time())
+
+    def report(self, per_kind: int) -> dict[str, Any]:
+        counts = ("reflections", "replays", "tokens", "squat_queries_seen", "junk_cert_replies", "reply_errors",
+                  "put_errors", "token_errors", "bytes")  # fmt: skip
+        return {"sent": {k: self.sent[k] for k in KINDS}, "families": dict(sorted(self.families.items())),
+                **{c: self.counts[c] for c in counts}, "captured": {k: self.seen[k] for k in KINDS},
+                "saw_rounds": self.running, "per_kind": per_kind, "t_flood_start": self.t_flood[0],
+                "t_flood_end": self.t_flood[1]}  # fmt: skip
+
+
+def _run(args: argparse.Namespace) -> int:
+    lifecycle.install_signal_handlers()
+    config = zconfig.build_config(zconfig.client_options(args.connect))
+    flood: Flood | None = None
+    try:
+        with lifecycle.open_session(config) as session:
+            flood = Flood(session, args)
+            try:
+                flood.declare(squat=False)
+                if args.squat_at_ready:
+                    flood.declare(squat=True)
+                lifecycle.ready("flood", zone=args.zone, ids=flood.ids, per_kind=args.per_kind)
+                flood.big = _huge()
+                flood.wait_for_rounds(args.wait_s)
+                if not args.squat_at_ready:
+                    flood.declare(squat=True)
+                flood.run(args.per_kind, args.duration, args.families)
+            finally:
+                flood.release()
+    finally:
+        if flood is not None:
+            write_json(args.out, flood.report(args.per_kind))
+    return 0
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m tests.integration.flood", description=__doc__.split("\n")[0])
+    p.add_argument("--connect", action="append", required=True, metavar="EP")
+    p.add_argument("--zone", default="zone-0")
+    p.add_argument("--ids", required=True, help="comma-separated ids of the nodes' share and advice keys")
+    p.add_argument("--base-id", default="base")
+    p.add_argument("--per-kind", type=int, default=10_000, help="hostile frames per key kind (default 10000)")
+    p.add_argument("--duration", type=float, default=30.0, help="seconds to spread the flood over (default 30)")
+    p.add_argument("--wait-s", type=float, default=120.0, help="longest wait for running rounds (default 120)")
+    p.add_argument("--families", type=_families, default=set(ALL_FAMILIES),
+                   help="families to use (default: all; shares are reflected regardless)")  # fmt: skip
+    p.add_argument("--seed", type=int, default=None, help="seed of the attacker's choices (default: random)")
+    p.add_argument("--squat-at-ready", action="store_true", help="squat on cert/* from READY (see the docstring)")
+    p.add_argument("--out", type=Path, required=True, help="where to write what was sent (JSON)")
+    return p
+
+
+def _families(text: str) -> set[str]:
+    chosen = set(text.split(","))
+    if chosen - {*ALL_FAMILIES} or not chosen & {*FAMILIES}:
+        raise argparse.ArgumentTypeError(f"a comma-separated list of {ALL_FAMILIES}, at least one paced")
+    return chosen
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.per_kind < len(SCHEDULED) or not args.duration > 0:
+        parser.error(f"--per-kind must be at least {len(SCHEDULED)} and --duration positive")
+    return lifecycle.run_node(lambda: _run(args), log=lifecycle.setup_logging("INFO", node="flood"))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
