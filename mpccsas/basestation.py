@@ -24,7 +24,6 @@ from .events import Decided, Output, Phase, RoundFailed
 from .graph import Digraph
 from .grid import SpeedGrid
 from .messages import Abort, Aggregate, Announce, AnyVec, Arithmetic, MaskMode, Message, Result, kind_of
-from .optimum import argmin_highest
 from .vehicle import mask_bound
 
 
@@ -209,11 +208,12 @@ class BaseStationMachine:
         a = r.announce
         total = self._total(r)
         # In the ring the masked aggregate is a signed (two's complement) fixed-point vector.
-        # Ties go to the highest position; a permuted round has none (the members' tie-break
-        # term makes every entry distinct and encodes the highest-speed rule).
-        index = argmin_highest(total.view(np.int64) if a.arithmetic is Arithmetic.RING else total)
+        # Every position at the minimum goes back: the vehicles, who know the permutation, apply
+        # the highest-speed rule, so the base station breaks no tie and learns no order.
+        values = total.view(np.int64) if a.arithmetic is Arithmetic.RING else total
+        positions = tuple(int(i) for i in np.flatnonzero(values == values.min()))
         r.phase = Phase.DONE
-        return [Result(a.round_id, index, a.members, r.digest), Decided(a.round_id, index, a.members)]
+        return [Result(a.round_id, positions, a.members, r.digest), Decided(a.round_id, positions, a.members)]
 
     def _abort(self, reason: str) -> list[Output]:
         r = self._round

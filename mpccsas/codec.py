@@ -17,7 +17,7 @@ Bodies (all keys required, no others allowed)::
                cb:float
     share    : r:int from:str to:str sealed:bin
     aggregate: r:int from:str to:str vec:VEC ad:bin(32)
-    result   : r:int idx:int mem:[str] ad:bin(32)
+    result   : r:int idx:[int] mem:[str] ad:bin(32)
     abort    : r:int why:str
     VEC      : {dt:str ("<u8" | "<f8"), n:int, d:bin (n * 8 bytes, little-endian)}
 
@@ -162,6 +162,13 @@ def _str_list(obj: dict[str, Any], key: str, what: str) -> tuple[str, ...]:
     return tuple(value)
 
 
+def _int_list(obj: dict[str, Any], key: str, what: str) -> tuple[int, ...]:
+    value = _typed(obj, key, list, what)
+    if any(type(x) is not int for x in value):
+        raise CodecError(f"{what}.{key}: expected a list of int")
+    return tuple(value)
+
+
 def _digest_field(obj: dict[str, Any], what: str) -> bytes:
     value = _typed(obj, "ad", bytes, what)
     if len(value) != DIGEST_BYTES:
@@ -224,7 +231,7 @@ def encode_body(message: Message) -> bytes:
         obj = {"r": message.round_id, "from": message.sender, "to": message.recipient,
                "vec": _vector_obj(message.vector), "ad": message.announce_digest}  # fmt: skip
     elif isinstance(message, Result):
-        obj = {"r": message.round_id, "idx": message.wire_index, "mem": list(message.members),
+        obj = {"r": message.round_id, "idx": list(message.wire_indices), "mem": list(message.members),
                "ad": message.announce_digest}  # fmt: skip
     elif isinstance(message, Abort):
         obj = {"r": message.round_id, "why": message.reason}
@@ -278,7 +285,7 @@ def decode_body(kind: Kind, body: bytes) -> Message:
         )  # fmt: skip
     if kind is Kind.RESULT:
         return _build(  # type: ignore[no-any-return]
-            Result, what, round_id=r, wire_index=_typed(m, "idx", int, what), members=_str_list(m, "mem", what),
+            Result, what, round_id=r, wire_indices=_int_list(m, "idx", what), members=_str_list(m, "mem", what),
             announce_digest=_digest_field(m, what),
         )  # fmt: skip
     return _build(Abort, what, round_id=r, reason=_typed(m, "why", str, what))  # type: ignore[no-any-return]

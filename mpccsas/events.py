@@ -37,7 +37,7 @@ class Decided:
     """The base station decided a round (it knows only the wire index)."""
 
     round_id: int
-    wire_index: int
+    wire_indices: tuple[int, ...]
     members: tuple[str, ...]
 
 

@@ -109,19 +109,3 @@ def derive_mask(group_secret: bytes, round_id: int, m: int, *, permute: bool) ->
 def max_mask_bound(max_abs_value: float) -> float:
     """The largest |g(x)| any derived mask can produce for |x| <= max_abs_value."""
     return A_RANGE[1] * max_abs_value + max(abs(B_RANGE[0]), abs(B_RANGE[1]))
-
-
-def tiebreak_scale(members: int, m: int) -> int:
-    """The factor a permuted round multiplies encoded costs by, to make room for the tie-break.
-
-    Each member adds ``M - 1 - j`` at grid index j after scaling by ``K = members * M``, so the
-    aggregate is ``K * sum + members * (M - 1 - j)`` with the second term below K: the arg-min
-    is the minimum of the sum, and among equal sums the highest index. Without it the base
-    station, which sees a shuffled vector, would break ties at random.
-    """
-    return members * m
-
-
-def tiebreak_terms(m: int) -> NDArray[np.uint64]:
-    """``M - 1 - j`` for j = 0..M-1 (see :func:`tiebreak_scale`)."""
-    return np.arange(m - 1, -1, -1, dtype=np.uint64)

@@ -10,6 +10,7 @@ Round flow: Announce (base -> all), Share (vehicle -> out-neighbour, sealed), Ag
 
 from __future__ import annotations
 
+import itertools
 import math
 import re
 from dataclasses import dataclass
@@ -230,16 +231,23 @@ class Aggregate:
 @dataclass(frozen=True, slots=True)
 class Result:
     round_id: int
-    wire_index: int
-    """Arg-min position in the (possibly permuted) aggregate; vehicles map it to a speed."""
+    wire_indices: tuple[int, ...]
+    """Every position of the (possibly permuted) aggregate that reaches its minimum, ascending;
+    vehicles map them to grid speeds and adopt the highest (the base station breaks no tie, so
+    in a permuted round it learns nothing of the order)."""
     members: tuple[str, ...]
     announce_digest: bytes
     """Digest of the announce this result decides: a result never applies to another round's set."""
 
     def __post_init__(self) -> None:
         _check_round(self.round_id)
-        if isinstance(self.wire_index, bool) or not 0 <= self.wire_index < MAX_GRID:
-            raise ValueError("wire_index out of range")
+        idx = self.wire_indices
+        if not isinstance(idx, tuple):
+            raise ValueError("wire_indices must be a tuple")
+        if not 0 < len(idx) <= MAX_GRID or any(isinstance(i, bool) or not 0 <= i < MAX_GRID for i in idx):
+            raise ValueError("wire_indices must be 1..MAX_GRID positions in range")
+        if any(b <= a for a, b in itertools.pairwise(idx)):
+            raise ValueError("wire_indices must be strictly ascending")
         if len(self.members) > MAX_MEMBERS:
             raise ValueError(f"a result names at most {MAX_MEMBERS} members")
         _check_digest(self.announce_digest)

@@ -62,27 +62,16 @@ def round_mask(announce: Announce, group_secret: bytes | None) -> masks.Mask:
 
 
 def mask_bound(announce: Announce) -> float:
-    """The largest |masked cost| any member may contribute in this round, in cost units (for a
-    permuted round including the tie-break scale, so the ring check covers it)."""
+    """The largest |masked cost| any member may contribute in this round, in cost units."""
     if announce.mask is MaskMode.AFFINE:
         return masks.AffineMap(announce.affine_a, announce.affine_b).bound(announce.cost_bound)
-    bound = masks.max_mask_bound(announce.cost_bound)
-    if announce.mask is MaskMode.GROUP_PERMUTED:
-        bound = (bound + 1.0) * masks.tiebreak_scale(len(announce.members), announce.grid_m)
-    return bound
+    return masks.max_mask_bound(announce.cost_bound)
 
 
 def encode_masked(announce: Announce, mask: masks.Mask, values: F64) -> NDArray[np.uint64]:
-    """A member's ring vector for the round: mask, fixed-point encode and, for a permuted round,
-    the exact tie-break (masks.tiebreak_scale), then the permutation."""
-    fixed = ring.FixedPoint(announce.frac_bits)
-    if announce.mask is not MaskMode.GROUP_PERMUTED:
-        return fixed.encode(mask.apply(values))
-    encoded = fixed.encode(mask.affine.apply(values))
-    scale = np.uint64(masks.tiebreak_scale(len(announce.members), announce.grid_m))
-    tied = encoded * scale + masks.tiebreak_terms(announce.grid_m)  # exact in Z_2^64
-    assert mask.permutation is not None
-    return tied[mask.permutation]
+    """A member's ring vector for the round: mask (affine, then the permutation if any) and
+    fixed-point encode."""
+    return ring.FixedPoint(announce.frac_bits).encode(mask.apply(values))
 
 
 @dataclass(slots=True)
@@ -223,7 +212,7 @@ class ParticipantMachine:
         r = self._current()
         if res.announce_digest != r.digest or res.members != r.announce.members:
             raise self._error("result does not answer this round's announce", res)
-        if res.wire_index >= r.announce.grid_m:
+        if res.wire_indices[-1] >= r.announce.grid_m:
             raise self._error("result index outside the grid", res)
         r.phase = Phase.DONE
         r.ended_by = res
@@ -387,7 +376,8 @@ class VehicleMachine(ParticipantMachine):
     def _advice(self, r: _Round, res: Result) -> list[Output]:
         assert r.mask is not None
         a = r.announce
-        index = r.mask.grid_index(res.wire_index)
+        # The highest speed among the tied minima: the oracle's rule (optimum.argmin_highest).
+        index = max(r.mask.grid_index(i) for i in res.wire_indices)
         speed = float(np.linspace(a.grid_lo_kmh, a.grid_hi_kmh, a.grid_m)[index])
         return [Advice(a.round_id, speed, index)]
 

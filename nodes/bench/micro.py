@@ -327,7 +327,7 @@ def crypto_codec(m: int = 100, announce_ns: Sequence[int] = (6, 120), repeats: i
     for n in announce_ns:
         announce, rings, fleet = _announce(n, m)
         ops |= _codec_ops(f"announce_n{n}", announce, rings[BASE_ID], rings[fleet[0][0]], repeats)
-        result = Result(announce.round_id, 0, announce.members, codec.announce_digest(announce))
+        result = Result(announce.round_id, (0,), announce.members, codec.announce_digest(announce))
         ops |= _codec_ops(f"result_n{n}", result, rings[BASE_ID], rings[fleet[0][0]], repeats)
         ops[f"vehicle_handle_announce_n{n}"] = _handle_announce_us(n, repeats)
     paths = {n: _vehicle_path(n) for n in announce_ns}

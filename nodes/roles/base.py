@@ -259,7 +259,9 @@ class BaseNode:
     def _emit(self, outputs: list[Output]) -> None:
         for o in outputs:
             if isinstance(o, Decided):
-                self._report(o.round_id, "ok", o.members, reason="", wire_index=o.wire_index)
+                self._report(
+                    o.round_id, "ok", o.members, reason="", wire_index=o.wire_indices[0], ties=len(o.wire_indices)
+                )
             elif isinstance(o, RoundFailed):
                 a = self.machine.current
                 members = a.members if a is not None and a.round_id == o.round_id else ()
@@ -272,10 +274,13 @@ class BaseNode:
                     self.timing.announce_wall = time.time()
                 self.timing.control_bytes += self.rt.send(o)
 
-    def _report(self, round_id: int, status: str, members: tuple[str, ...], *, reason: str, wire_index: int) -> None:
+    def _report(
+        self, round_id: int, status: str, members: tuple[str, ...], *, reason: str, wire_index: int, ties: int = 0
+    ) -> None:
         a = self.machine.current
         body = {
             "r": round_id, "status": status, "members": list(members), "reason": reason, "idx": wire_index,
+            "ties": ties,
             "t_announce": self.timing.announce_wall, "t_end": time.time(), "epoch": self.timing.epoch,
             "M": a.grid_m if a is not None else 0, "dummy": a.dummy if a is not None else None,
             "aggregate_bytes": self.timing.aggregate_bytes, "control_bytes": self.timing.control_bytes,

@@ -109,7 +109,7 @@ class Targets:
         return [
             rings["base"].pack(a), rings[IDS[0]].pack(Share(1, IDS[0], IDS[1], sealed)),
             rings[IDS[0]].pack(Aggregate(1, IDS[0], vec, "base", ad)),
-            rings["base"].pack(Result(1, 2, a.members, ad)), rings["base"].pack(Abort(1, "x")),
+            rings["base"].pack(Result(1, (2,), a.members, ad)), rings["base"].pack(Abort(1, "x")),
             reports.pack(ident, "advice", ZONE, {"r": 1, "speed": 50.0, "idx": 2, "t": 0.0}),
             reports.pack(self.keys["base"].identity, "report", ZONE,
                          {"r": 1, "status": "ok", "members": IDS, "reason": "", "idx": 2, "epoch": 1}),

@@ -48,7 +48,7 @@ SAMPLES: list[Message] = [
     Share(3, "a", "b", b"\x01" * 40),
     Aggregate(3, "a", Vector.of(np.arange(10, dtype=np.uint64)), "base", AD),
     Aggregate(3, "a", Vector.of(np.linspace(0, 1, 10)), "base", AD),
-    Result(3, 4, ("a", "b"), AD),
+    Result(3, (4,), ("a", "b"), AD),
     Abort(3, "member left"),
 ]
 

@@ -40,7 +40,7 @@ def _genuine() -> list[bytes]:
         RINGS["base"].pack(ANNOUNCE),
         RINGS["a"].pack(share),
         RINGS["a"].pack(Aggregate(1, "a", VEC, "base", AD)),
-        RINGS["base"].pack(Result(1, 3, ANNOUNCE.members, AD)),
+        RINGS["base"].pack(Result(1, (3,), ANNOUNCE.members, AD)),
         RINGS["base"].pack(Abort(1, "x")),
     ]
 

@@ -90,7 +90,7 @@ def test_group_permuted_mask_hides_the_curve_from_the_base() -> None:
     ids = [v for v, _ in fleet]
     link, base, _ = build(fleet, RoundParams(mask=MaskMode.GROUP_PERMUTED), dummy=False)
     outcome = link.run_round(ids, Digraph.ring(ids))
-    assert outcome.decided is not None and outcome.decided.wire_index != 47  # permuted position
+    assert outcome.decided is not None and outcome.decided.wire_indices != (47,)  # permuted position
     assert {a.grid_index for a in outcome.advice.values()} == {47}
     curve = base.aggregate_curve()
     truth = sum(m(SpeedGrid().speeds()) for _, m in fleet)
@@ -158,7 +158,7 @@ def test_stale_duplicate_and_foreign_messages() -> None:
     with pytest.raises(RemoteProtocolError, match="stale"):
         parts["b"].handle(share, 0.0, "a")
     with pytest.raises(RemoteProtocolError, match="not from the base"):
-        va.handle(Result(a2.round_id, 0, a2.members, codec.announce_digest(a2)), 0.0, "b")
+        va.handle(Result(a2.round_id, (0,), a2.members, codec.announce_digest(a2)), 0.0, "b")
 
 
 def test_early_share_is_buffered_until_its_announce() -> None:
@@ -187,7 +187,7 @@ def _drive(machine, phase, a: Announce, krs, *, dummy: bool = False):  # type: i
     if phase in (Phase.AWAITING_RESULT, Phase.DONE):
         machine.handle(share(), 0.0, sender)
     if phase is Phase.DONE:
-        machine.handle(Result(a.round_id, 1, a.members, ad), 0.0, "base")
+        machine.handle(Result(a.round_id, (1,), a.members, ad), 0.0, "base")
     if phase is Phase.ABORTED:
         machine.handle(Abort(a.round_id, "x"), 0.0, "base")
     import dataclasses
@@ -198,7 +198,7 @@ def _drive(machine, phase, a: Announce, krs, *, dummy: bool = False):  # type: i
         "announce": fresh_announce,
         "share": share(),
         "aggregate": Aggregate(a.round_id, sender, vec, "base", ad),
-        "result": Result(a.round_id, 2, a.members, ad),
+        "result": Result(a.round_id, (2,), a.members, ad),
         "abort": Abort(a.round_id, "y"),
     }
 
@@ -248,7 +248,7 @@ def test_base_phase_message_matrix(phase: Phase, kind: str) -> None:
         "announce": a or _announce_for(BaseStationMachine("base", RoundParams()), ids),
         "share": Share(rid, "a", "base", b"x"),
         "aggregate": Aggregate(rid, "a", Vector.of(np.ones(8, np.uint64)), "base", ad),
-        "result": Result(rid, 0, tuple(ids), ad),
+        "result": Result(rid, (0,), tuple(ids), ad),
         "abort": Abort(rid, "x"),
     }
     before = base.snapshot()
@@ -310,15 +310,30 @@ def test_ties_go_to_the_highest_speed_in_every_mask_mode(mask: MaskMode, seed: i
         assert {a.grid_index for a in outcome.advice.values()} == {want[0]}, (mask, ids)
 
 
-def test_permuted_tiebreak_is_counted_in_the_capacity_check() -> None:
-    """The tie-break multiplies encoded costs by members * M: a configuration that fits without
-    it may not fit with it, and the base station must refuse it before announcing."""
-    ids = [f"v{i}" for i in range(50)]
-    ok = BaseStationMachine("base", RoundParams(mask=MaskMode.GROUP, cost_bound=1e8, frac_bits=16))
-    ok.start_round(ids, Digraph.ring(ids), 0.0)
-    permuted = BaseStationMachine("base", RoundParams(mask=MaskMode.GROUP_PERMUTED, cost_bound=1e8, frac_bits=16))
-    with pytest.raises(LocalProtocolError, match="overflow"):
-        permuted.start_round(ids, Digraph.ring(ids), 0.0)
+@pytest.mark.parametrize("seed", range(3))
+def test_the_tie_break_attack_recovers_no_order_from_a_permuted_round(seed: int) -> None:
+    """The attack on the old exact tie-break: members added ``M-1-j`` scaled by ``K = N*M``, so the
+    base read ``j = M-1 - (V mod K)/N`` at every wire position and undid the permutation. Now the
+    base sees the masked sums alone: the attack's guess of the permutation is no better than
+    chance (about one position in M by luck), and the result names every minimum position."""
+    fleet = [(f"{t}-1", TABLE_I[t]) for t in TABLE_I]
+    ids = [v for v, _ in fleet]
+    link, base, parts = build(fleet, RoundParams(mask=MaskMode.GROUP_PERMUTED), seed=seed, dummy=False)
+    outcome = link.run_round(ids, Digraph.ring(ids))
+    assert outcome.decided is not None
+    a = base.current
+    assert a is not None
+    total = np.zeros(a.grid_m, dtype=np.uint64)
+    for vec in base._round.sums.values():  # type: ignore[union-attr]
+        total += vec
+    n, m = len(ids), a.grid_m
+    k = np.uint64(n * m)
+    guess = (m - 1) - ((total % k) // np.uint64(n)).astype(np.int64)
+    vehicle = parts[ids[0]]
+    truth = vehicle._round.mask.permutation  # type: ignore[union-attr]
+    assert truth is not None
+    assert int(np.sum(guess == truth)) <= 5, "the base recovered the permutation"
+    assert {adv.grid_index for adv in outcome.advice.values()} == {grid_optimum([m for _, m in fleet], SpeedGrid())[0]}
 
 
 def test_a_forged_early_share_cannot_take_the_real_ones_place() -> None:
