@@ -67,6 +67,8 @@ class Fleet:
     checked_out: int = 0
     env: dict[str, str] = field(default_factory=dict)
     """Extra environment of every child (e.g. ``runtime.EXPRESS_ENV``), over this process's."""
+    argvs: dict[str, list[str]] = field(default_factory=dict)
+    restarts: dict[str, int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.provisioner = keyfiles.Provisioner(self.out / "keys")
@@ -80,9 +82,21 @@ class Fleet:
             args += ["--connect", ep]
         return args
 
-    def _spawn(self, name: str, argv: list[str]) -> Proc:
-        proc = spawn([sys.executable, "-m", "nodes.cli", *argv], name, self.env, stderr_path=self.logs / f"{name}.log")
+    def _spawn(self, name: str, argv: list[str], log: str | None = None) -> Proc:
+        log_path = self.logs / f"{log or name}.log"
+        proc = spawn([sys.executable, "-m", "nodes.cli", *argv], name, self.env, stderr_path=log_path)
         self.procs[name] = proc
+        self.argvs[name] = argv
+        return proc
+
+    def restart(self, name: str) -> Proc:
+        """SIGKILL one of this fleet's processes (a crash) and start it again with the same
+        arguments (its log: ``<name>-restart<k>.log``); returns once the new one is ready."""
+        self.procs[name].kill()
+        self.procs[name].wait(10.0)
+        self.restarts[name] = self.restarts.get(name, 0) + 1
+        proc = self._spawn(name, self.argvs[name], log=f"{name}-restart{self.restarts[name]}")
+        proc.wait_ready(READY_TIMEOUT_S)
         return proc
 
     def start_services(self, min_members: int, extra_base_args: tuple[str, ...] = ()) -> None:

@@ -304,7 +304,11 @@ def run(args: argparse.Namespace) -> int:
         config = zconfig.build_config(zconfig.options_from_args(args, mode="client"))
         with lifecycle.open_session(config) as session:
             rt = NodeRuntime(session, zone.zone, keys, log)
-            machine = BaseStationMachine(keys.identity.node_id, zone.round, dummy_id=args.dummy_id)
+            # Round ids from the clock (ms): a restarted base station starts above every id it
+            # issued before (it issues far fewer than one per ms), so running vehicles, which
+            # refuse stale rounds, accept its first announce.
+            first = max(1, time.time_ns() // 1_000_000)
+            machine = BaseStationMachine(keys.identity.node_id, zone.round, dummy_id=args.dummy_id, first_round=first)
             node = BaseNode(
                 rt, machine, zone, args.period or zone.period_s, args.min_members, args.dummy_id,
                 schedule=args.schedule, checkin_timeout_s=args.checkin_timeout,

@@ -179,8 +179,8 @@ def _drive(args: argparse.Namespace) -> int:
     class ReportingFleet(fleet_mod.Fleet):
         """A Fleet that reports every child as it spawns it, so tests know every process group."""
 
-        def _spawn(self, name: str, argv: list[str]) -> NodeProc:
-            proc = super()._spawn(name, argv)
+        def _spawn(self, name: str, argv: list[str], log: str | None = None) -> NodeProc:
+            proc = super()._spawn(name, argv, log)
             _emit("spawned", name=name, pid=proc.pid)
             return proc
 
@@ -206,6 +206,11 @@ def _drive(args: argparse.Namespace) -> int:
                 fleet.kill_vehicle(args.kill)
                 _emit("action", action="kill", id=args.kill, round=announced, code=fleet.procs[args.kill].returncode)
                 rounds.wait_for(lambda: rounds.ok_after(announced) >= args.after, f"{args.after} ok rounds after kill")
+            elif args.scenario == "restart-base":
+                before = rounds.last_reported()
+                fleet.restart(BASE_ID)
+                _emit("action", action="restart-base", round=before)
+                rounds.wait_for(lambda: rounds.ok_after(before) >= args.after, f"{args.after} ok rounds after restart")
             elif args.scenario == "add":
                 new_id, model = args.add.split(":", 1)
                 before_start = rounds.last_reported()  # announced before the new process existed
@@ -310,7 +315,7 @@ def _drive_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", action="append", required=True)
     p.add_argument("--config", type=Path, required=True)
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--scenario", choices=("kill", "add", "inject"), required=True)
+    p.add_argument("--scenario", choices=("kill", "add", "inject", "restart-base"), required=True)
     p.add_argument("--period", type=float, default=0.1)
     p.add_argument("--before", type=int, default=3, help="ok rounds before the action")
     p.add_argument("--after", type=int, default=5, help="ok rounds after the action")

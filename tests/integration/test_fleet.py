@@ -129,16 +129,17 @@ def assert_no_wrong_advice(driver: Proc, records: list[dict[str, Any]]) -> None:
             assert not view["adopted"], f"advice adopted in round {rid}, which was {view['status']}"
 
 
-def assert_all_stopped(driver: Proc, pgids: list[int], *, killed: tuple[str, ...] = ()) -> None:
+def assert_all_stopped(driver: Proc, pgids: list[int], *, killed: tuple[str, ...] = (), restarted: int = 0) -> None:
     """After ``Fleet.stop()``: every child ended (SIGTERM -> exit 0, so none needed SIGKILL except
-    those the test killed) and no process of any process group the driver started is running."""
+    those the test killed) and no process of any process group the driver started is running
+    (``restarted``: processes the driver replaced, whose groups it also reported)."""
     stopped = harness.one_event(driver, "stopped")["procs"]
     assert set(stopped) >= {harness.BASE_ID, harness.DUMMY_ID, *CASE1_IDS}
     for name, end in stopped.items():
         assert end["code"] == (-signal.SIGKILL if name in killed else 0), (name, end)
         assert not end["alive"], name
     assert not driver.group_alive()
-    assert len(pgids) == len(stopped)
+    assert len(pgids) == len(stopped) + restarted
     assert {pgid: harness.live_group_members(pgid) for pgid in pgids} == {pgid: [] for pgid in pgids}
 
 
@@ -241,6 +242,24 @@ def test_killed_vehicle_leaves_only_correct_rounds(procs: ProcSet, run: FleetRun
     # The round in flight at the kill (usually aborted: "member R018-1 left") gave no advice or
     # the right one; that was checked with every other round above.
     assert_all_stopped(driver, run.pgids, killed=(KILLED,))
+
+
+@pytest.mark.timeout(150)
+def test_a_restarted_base_station_is_back_to_ok_rounds_within_two_rounds(
+    procs: ProcSet, run: FleetRun, router: Router
+) -> None:
+    """Round ids come from the clock, so the running vehicles (which refuse stale rounds)
+    accept the restarted base station's first announce: no wait until it passes the old ids."""
+    driver = run_driver(procs, run, router, "restart-base", "--before", "3", "--after", "5")
+    action = harness.one_event(driver, "action")
+    assert action["action"] == "restart-base"
+    records = rounds_of(driver)
+    assert_no_wrong_advice(driver, records)
+    after = [r for r in records if r["round"] > action["round"]]
+    assert len([r for r in after if r["status"] == "ok"]) >= 5
+    assert any(r["status"] == "ok" for r in after[:2]), [(r["round"], r["status"], r["reason"]) for r in after[:4]]
+    assert all(r["members"] == CASE1_IDS for r in after if r["status"] == "ok")
+    assert_all_stopped(driver, run.pgids, restarted=1)
 
 
 @pytest.mark.timeout(150)
