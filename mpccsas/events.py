@@ -58,7 +58,23 @@ class Rejected:
     reason: str
 
 
-Event = Advice | Decided | RoundFailed | Rejected
+@dataclass(frozen=True, slots=True)
+class Refused:
+    """A vehicle's policy (mpccsas/policy.py) refused an announce, or advice outside its band."""
+
+    round_id: int
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
+class Clipped:
+    """A vehicle clipped ``points`` of its cost curve to the round's public bound."""
+
+    round_id: int
+    points: int
+
+
+Event = Advice | Decided | RoundFailed | Rejected | Refused | Clipped
 Output = Message | Event
 
 

@@ -17,7 +17,7 @@ import numpy as np
 from .auth import Identity, KeyDirectory, Keyring
 from .basestation import BaseStationMachine
 from .errors import MpccsasError
-from .events import Advice, Decided, Output, Rejected, RoundFailed
+from .events import Advice, Clipped, Decided, Output, Refused, Rejected, RoundFailed
 from .graph import Digraph
 from .messages import Abort, Aggregate, Announce, Message, Result, Share, kind_of
 from .vehicle import ParticipantMachine
@@ -29,6 +29,8 @@ class RoundOutcome:
     advice: dict[str, Advice] = field(default_factory=dict)
     failed: list[RoundFailed] = field(default_factory=list)
     rejected: list[Rejected] = field(default_factory=list)
+    refused: dict[str, Refused] = field(default_factory=dict)
+    clipped: dict[str, int] = field(default_factory=dict)
     bytes_by_kind: Counter[str] = field(default_factory=Counter)
     messages_by_kind: Counter[str] = field(default_factory=Counter)
 
@@ -83,6 +85,10 @@ class FakeLink:
                 outcome.failed.append(o)
             elif isinstance(o, Rejected):
                 outcome.rejected.append(o)
+            elif isinstance(o, Refused):
+                outcome.refused[sender] = o
+            elif isinstance(o, Clipped):
+                outcome.clipped[sender] = o.points
             else:
                 self._post(sender, o, outcome)
 

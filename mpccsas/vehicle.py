@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 from . import codec, masks, ring, sharing
 from .binding import NO_DIGEST, Binding
 from .errors import AuthError, CodecError, LocalProtocolError, MpccsasError, RemoteProtocolError
-from .events import Advice, Output, Phase, Rejected, RoundFailed, Sealer
+from .events import Advice, Clipped, Output, Phase, Refused, Rejected, RoundFailed, Sealer
 from .messages import (
     Abort,
     Aggregate,
@@ -39,6 +39,7 @@ from .messages import (
     Vector,
     kind_of,
 )
+from .policy import Policy
 
 F64 = NDArray[np.float64]
 CostFn = Callable[[F64], F64]
@@ -167,8 +168,12 @@ class ParticipantMachine:
             out.append(RoundFailed(current.announce.round_id, "superseded by a newer round"))
         self._drop_buffer_below(a.round_id)
         digest = codec.announce_digest(a)
-        if self.node_id not in dict(a.graph):
+        refusal = self._refusal(a) if self.node_id in dict(a.graph) else None
+        if self.node_id not in dict(a.graph) or refusal is not None:
+            # Refused rounds are followed as an observer: nothing is sent, whatever the reason.
             self._round = _Round(a, Phase.IDLE, now + a.timeout_s, frozenset(), digest)
+            if refusal is not None:
+                out.append(Refused(a.round_id, refusal))
             return out
         self._round = _Round(a, Phase.SHARING, now + a.timeout_s, frozenset(a.in_of(self.node_id)), digest)
         out.extend(self._start(self._round))
@@ -292,6 +297,10 @@ class ParticipantMachine:
         r.phase = Phase.AWAITING_RESULT
         return [Aggregate(a.round_id, self.node_id, Vector.of(total), a.base, r.digest)]
 
+    def _refusal(self, a: Announce) -> str | None:
+        """Why this node takes no part in ``a`` (its policy), or None."""
+        return None
+
     def _start(self, r: _Round) -> list[Output]:
         return []
 
@@ -333,12 +342,17 @@ class VehicleMachine(ParticipantMachine):
         *,
         group_secret: bytes | None = None,
         real_rng: np.random.Generator | None = None,
+        policy: Policy | None = None,
     ) -> None:
         super().__init__(node_id, base_id, sealer)
         self._cost = cost
         self._draw = draw
         self._group_secret = group_secret
         self._real_rng = real_rng
+        self._policy = policy
+
+    def _refusal(self, a: Announce) -> str | None:
+        return None if self._policy is None else self._policy.refusal(a, self.node_id)
 
     def _start(self, r: _Round) -> list[Output]:
         a = r.announce
@@ -347,11 +361,13 @@ class VehicleMachine(ParticipantMachine):
         if values.shape != speeds.shape or not np.all(np.isfinite(values)):
             raise LocalProtocolError("cost model returned a malformed vector", round_id=a.round_id,
                                      sender=self.node_id, phase=r.phase.value)  # fmt: skip
-        if float(np.max(np.abs(values))) > a.cost_bound:
-            raise LocalProtocolError(
-                f"cost {float(np.max(np.abs(values))):.6g} exceeds the round's bound {a.cost_bound:.6g}",
-                round_id=a.round_id, sender=self.node_id, phase=r.phase.value,
-            )  # fmt: skip
+        out: list[Output] = []
+        over = int(np.count_nonzero(np.abs(values) > a.cost_bound))
+        if over:
+            # Clipped, never a reason to sit out: skipping rounds whose bound the cost exceeds
+            # would let a base station bisect on cost_bound and read f(s) point by point.
+            values = np.clip(values, -a.cost_bound, a.cost_bound)
+            out.append(Clipped(a.round_id, over))
         r.mask = round_mask(a, self._group_secret)
         outs = a.out_of(self.node_id)
         k = len(outs) + 1
@@ -366,7 +382,6 @@ class VehicleMachine(ParticipantMachine):
                                          sender=self.node_id, phase=r.phase.value)  # fmt: skip
             shares = sharing.split_real(masked, k, self._real_rng)
         r.kept = shares[0]
-        out: list[Output] = []
         for recipient, share in zip(outs, shares[1:], strict=True):
             bound = Binding("share", self._sealer.zone, a.round_id, self.node_id, recipient, r.digest)
             sealed = self._sealer.seal(bound, codec.encode_vector(Vector.of(share)))
@@ -379,6 +394,8 @@ class VehicleMachine(ParticipantMachine):
         # The highest speed among the tied minima: the oracle's rule (optimum.argmin_highest).
         index = max(r.mask.grid_index(i) for i in res.wire_indices)
         speed = float(np.linspace(a.grid_lo_kmh, a.grid_hi_kmh, a.grid_m)[index])
+        if self._policy is not None and not self._policy.advice_allowed(speed):
+            return [Refused(a.round_id, "advice_band")]
         return [Advice(a.round_id, speed, index)]
 
 

@@ -1,0 +1,83 @@
+"""A vehicle's own policy: what it accepts in an announce the base station signed.
+
+The base station signs every announce, so a signature says only that the base sent it. A base
+that cheats could name a one-member round with the public mask ``a = 1, b = 0`` (the member's
+curve in clear), make every member's only out-neighbour the dummy (every curve exposed to the
+base), or probe with a 2-point grid and a tight cost bound. A vehicle therefore checks each
+announce against its own configuration and takes part only if all of it holds; otherwise it
+sends nothing for that round (the same silence whatever the reason, so the base reads nothing
+from the content or the timing of a refusal) and the round times out at the base.
+
+Pure: the shell builds a :class:`Policy` from the zone TOML's ``[round]`` and ``[policy]``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from .errors import ConfigError
+from .grid import SpeedGrid
+from .messages import Announce, Arithmetic, MaskMode
+
+DEFAULT_MASKS = frozenset({MaskMode.GROUP, MaskMode.GROUP_PERMUTED})
+GraphCheck = Callable[[Announce], str | None]
+"""Confirms a member's out-neighbours from a source the base station does not control; returns
+a reason to refuse, or None."""
+
+
+@dataclass(frozen=True, slots=True)
+class Policy:
+    """``grid``, ``cost_bound``, ``arithmetic`` and ``mapping`` None: not checked (no zone
+    configuration given). ``advice_kmh``: the road's safe band; advice outside it is never
+    adopted."""
+
+    masks: frozenset[MaskMode] = DEFAULT_MASKS
+    min_members: int = 3
+    min_out: int = 1
+    advice_kmh: tuple[float, float] = (0.0, math.inf)
+    zone: str | None = None
+    grid: SpeedGrid | None = None
+    cost_bound: float | None = None
+    arithmetic: Arithmetic | None = None
+    mapping: tuple[float, float] | None = None
+    graph_check: GraphCheck | None = field(default=None, compare=False)
+
+    def __post_init__(self) -> None:
+        if not self.masks:
+            raise ConfigError("policy.masks: allow at least one mask mode")
+        if self.min_members < 1 or self.min_out < 0:
+            raise ConfigError("policy: min_members must be >= 1 and min_out >= 0")
+        lo, hi = self.advice_kmh
+        if not lo < hi:
+            raise ConfigError(f"policy.advice_kmh: need lo < hi, got {self.advice_kmh}")
+
+    def refusal(self, a: Announce, me: str) -> str | None:
+        """Why ``me`` must not take part in ``a``'s round (a short reason), or None."""
+        if a.mask not in self.masks:
+            return "mask"
+        if self.zone is not None and a.zone != self.zone:
+            return "zone"
+        if self.grid is not None and (a.grid_lo_kmh, a.grid_hi_kmh, a.grid_m) != (
+            self.grid.lo_kmh, self.grid.hi_kmh, self.grid.m,
+        ):  # fmt: skip
+            return "grid"
+        if self.cost_bound is not None and a.cost_bound != self.cost_bound:
+            return "cost_bound"
+        if self.arithmetic is not None and a.arithmetic is not self.arithmetic:
+            return "arithmetic"
+        if a.mask is MaskMode.AFFINE and self.mapping is not None and (a.affine_a, a.affine_b) != self.mapping:
+            return "mapping"
+        if len(a.members) < self.min_members:
+            return "members"
+        real = [t for t in a.out_of(me) if t in a.members]
+        if len(real) < self.min_out:
+            return "out_neighbours"
+        if self.graph_check is not None:
+            return self.graph_check(a)
+        return None
+
+    def advice_allowed(self, speed_kmh: float) -> bool:
+        lo, hi = self.advice_kmh
+        return lo <= speed_kmh <= hi

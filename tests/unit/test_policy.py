@@ -1,0 +1,124 @@
+"""A vehicle's policy against a base station that cheats (mpccsas/policy.py), over the fake link.
+
+Each cheat of the issue is tried on real machines and real bytes: the vehicle must send nothing
+(no share leaves it), and say why only to its own shell (a Refused event).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from mpccsas.basestation import BaseStationMachine, RoundParams
+from mpccsas.emissions import TABLE_I, CallableCost
+from mpccsas.events import Refused
+from mpccsas.fakelink import FakeLink, make_keyrings
+from mpccsas.graph import Digraph
+from mpccsas.grid import SpeedGrid
+from mpccsas.messages import Announce, Arithmetic, MaskMode, Share
+from mpccsas.optimum import grid_optimum
+from mpccsas.policy import Policy
+from mpccsas.sharing import numpy_source
+from mpccsas.vehicle import DummyMachine, VehicleMachine
+
+SECRET = bytes(range(32))
+GRID = SpeedGrid(5.0, 140.0, 28)
+HONEST = RoundParams(grid=GRID, mask=MaskMode.GROUP_PERMUTED, cost_bound=1.0e6)
+POLICY = Policy(zone="zone-0", grid=GRID, cost_bound=1.0e6, arithmetic=Arithmetic.RING, advice_kmh=(5.0, 140.0))
+FLEET = [(f"{t}-1", TABLE_I[t]) for t in TABLE_I]
+IDS = [v for v, _ in FLEET]
+
+
+def build(params: RoundParams, policy: Policy = POLICY, fleet=FLEET):  # type: ignore[no-untyped-def]
+    rng = np.random.default_rng(3)
+    ids = [v for v, _ in fleet]
+    krs = make_keyrings([*ids, "base", "dummy"], rng)
+    parts = {v: VehicleMachine(v, "base", m, krs[v], numpy_source(rng), group_secret=SECRET, policy=policy)
+             for v, m in fleet}  # fmt: skip
+    parts["dummy"] = DummyMachine("dummy", "base", krs["dummy"])  # type: ignore[assignment]
+    base = BaseStationMachine("base", params, dummy_id="dummy")
+    return FakeLink(base, krs, parts), parts  # type: ignore[arg-type]
+
+
+def shares_sent(parts, announce: Announce) -> dict[str, object]:  # type: ignore[no-untyped-def]
+    """What each vehicle does with ``announce``: its Refused reason, or the shares it sends."""
+    out = {}
+    for v in IDS:
+        outputs = parts[v].handle(announce, 0.0, "base")
+        refused = [o for o in outputs if isinstance(o, Refused)]
+        out[v] = refused[0].reason if refused else [o for o in outputs if isinstance(o, Share)]
+    return out
+
+
+def test_an_honest_round_passes_the_policy() -> None:
+    link, _ = build(HONEST)
+    outcome = link.run_round(IDS, Digraph.ring(IDS))
+    assert not outcome.refused
+    assert {a.grid_index for a in outcome.advice.values()} == {grid_optimum([m for _, m in FLEET], GRID)[0]}
+
+
+@pytest.mark.parametrize(
+    "cheat,reason",
+    [
+        ({"mask": MaskMode.AFFINE, "affine_a": 1.0, "affine_b": 0.0}, "mask"),  # the curve in clear
+        ({"grid_m": 2, "grid_lo_kmh": 70.0, "grid_hi_kmh": 71.0}, "grid"),  # a two-point probe
+        ({"cost_bound": 512.0}, "cost_bound"),  # bisecting f(s) on the bound
+        ({"arithmetic": Arithmetic.REAL}, "arithmetic"),  # the paper's leaky splitting
+    ],
+)
+def test_a_cheating_announce_is_refused_by_every_member(cheat: dict[str, object], reason: str) -> None:
+    link, parts = build(HONEST)
+    (honest,) = [m for m in link.base.start_round(IDS, Digraph.ring(IDS), 0.0) if isinstance(m, Announce)]
+    cheating = dataclasses.replace(honest, **cheat)  # type: ignore[arg-type]
+    assert shares_sent(parts, cheating) == dict.fromkeys(IDS, reason)
+
+
+def test_a_one_member_round_is_refused() -> None:
+    link, parts = build(HONEST)
+    (a,) = [m for m in link.base.start_round(IDS[:1], Digraph.from_edges(IDS[:1], {}), 0.0) if isinstance(m, Announce)]
+    assert a.members == (IDS[0],) and a.out_of(IDS[0]) == ("dummy",)
+    assert parts[IDS[0]].handle(a, 0.0, "base") == [Refused(a.round_id, "members")]
+
+
+def test_a_graph_where_every_member_shares_only_with_the_dummy_is_refused() -> None:
+    link, parts = build(HONEST)
+    sinks = Digraph.from_edges(IDS, {v: [] for v in IDS})  # the base attaches the dummy to every sink
+    (a,) = [m for m in link.base.start_round(IDS, sinks, 0.0) if isinstance(m, Announce)]
+    assert all(a.out_of(v) == ("dummy",) for v in IDS)
+    assert shares_sent(parts, a) == dict.fromkeys(IDS, "out_neighbours")
+
+
+def test_a_graph_the_members_source_does_not_confirm_is_refused() -> None:
+    """The base edits the graph: the vehicle's own source of truth (here: the ring the zone's
+    configuration implies) disagrees, so it refuses."""
+
+    def ring_check(a: Announce) -> str | None:
+        expected = Digraph.ring(list(a.members))
+        return None if all(set(a.out_of(v)) == set(expected.out[v]) for v in a.members) else "graph"
+
+    link, parts = build(HONEST, dataclasses.replace(POLICY, graph_check=ring_check))
+    edited = Digraph.from_edges(IDS, {v: [u for u in IDS if u != v][:1] for v in IDS})
+    (a,) = [m for m in link.base.start_round(IDS, edited, 0.0) if isinstance(m, Announce)]
+    assert "graph" in shares_sent(parts, a).values()
+    outcome = link.run_round(IDS, Digraph.ring(IDS))
+    assert not outcome.refused and outcome.decided is not None
+
+
+def test_a_cost_above_the_bound_is_clipped_not_a_reason_to_sit_out() -> None:
+    spiky = CallableCost("spiky", lambda s: np.where(s > 100, 5.0e6, 100.0 + s))
+    fleet = [*FLEET[:2], ("spiky-1", spiky)]
+    link, _ = build(HONEST, fleet=fleet)
+    ids = [v for v, _ in fleet]
+    outcome = link.run_round(ids, Digraph.ring(ids))
+    assert outcome.decided is not None and set(outcome.advice) == set(ids)
+    assert outcome.clipped == {"spiky-1": int(np.count_nonzero(GRID.speeds() > 100))}
+
+
+def test_advice_outside_the_safe_band_is_never_adopted() -> None:
+    band = dataclasses.replace(POLICY, advice_kmh=(80.0, 130.0))  # the group optimum (~69 km/h) is below it
+    link, _ = build(HONEST, band)
+    outcome = link.run_round(IDS, Digraph.ring(IDS))
+    assert outcome.decided is not None and not outcome.advice
+    assert {r.reason for r in outcome.refused.values()} == {"advice_band"}
