@@ -126,21 +126,21 @@ services:
   # --- vehicles on site-a (router-a)
   vehicle-r004:
     <<: *node
-    command: ["vehicle", "--key", "/keys/R004-1.key", "--model", "R004", "--zone", "zone-0",
+    command: ["vehicle", "--key", "/keys/R004-1.key", "--model", "R004", "--zone", "zone-0", "--config", "configs/paper_case1.toml",
               "--connect", "tcp/router-a:7447", "--connect-timeout-ms", "-1"]
     networks: [site-a]
     depends_on: *on-router-a
 
   vehicle-r005:
     <<: *node
-    command: ["vehicle", "--key", "/keys/R005-1.key", "--model", "R005", "--zone", "zone-0",
+    command: ["vehicle", "--key", "/keys/R005-1.key", "--model", "R005", "--zone", "zone-0", "--config", "configs/paper_case1.toml",
               "--connect", "tcp/router-a:7447", "--connect-timeout-ms", "-1"]
     networks: [site-a]
     depends_on: *on-router-a
 
   vehicle-r011:
     <<: *node
-    command: ["vehicle", "--key", "/keys/R011-1.key", "--model", "R011", "--zone", "zone-0",
+    command: ["vehicle", "--key", "/keys/R011-1.key", "--model", "R011", "--zone", "zone-0", "--config", "configs/paper_case1.toml",
               "--connect", "tcp/router-a:7447", "--connect-timeout-ms", "-1"]
     networks: [site-a]
     depends_on: *on-router-a
@@ -148,21 +148,21 @@ services:
   # --- vehicles on site-b (router-b, meshed to router-a)
   vehicle-r012:
     <<: *node
-    command: ["vehicle", "--key", "/keys/R012-1.key", "--model", "R012", "--zone", "zone-0",
+    command: ["vehicle", "--key", "/keys/R012-1.key", "--model", "R012", "--zone", "zone-0", "--config", "configs/paper_case1.toml",
               "--connect", "tcp/router-b:7447", "--connect-timeout-ms", "-1"]
     networks: [site-b]
     depends_on: *on-router-b
 
   vehicle-r018:
     <<: *node
-    command: ["vehicle", "--key", "/keys/R018-1.key", "--model", "R018", "--zone", "zone-0",
+    command: ["vehicle", "--key", "/keys/R018-1.key", "--model", "R018", "--zone", "zone-0", "--config", "configs/paper_case1.toml",
               "--connect", "tcp/router-b:7447", "--connect-timeout-ms", "-1"]
     networks: [site-b]
     depends_on: *on-router-b
 
   vehicle-r019:
     <<: *node
-    command: ["vehicle", "--key", "/keys/R019-1.key", "--model", "R019", "--zone", "zone-0",
+    command: ["vehicle", "--key", "/keys/R019-1.key", "--model", "R019", "--zone", "zone-0", "--config", "configs/paper_case1.toml",
               "--connect", "tcp/router-b:7447", "--connect-timeout-ms", "-1"]
     networks: [site-b]
     depends_on: *on-router-b

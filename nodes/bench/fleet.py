@@ -89,6 +89,10 @@ def zone_toml(zone_id: str, n: int, period_s: float) -> str:
         "",
         "[graph]",
         'topology = "ring"',
+        "",
+        "[policy]",
+        'masks = ["affine"]',
+        f"min_members = {min(n, 3)}",
     ]
     for model, count in zip(PAPER_TYPES, per_type, strict=True):
         if count:

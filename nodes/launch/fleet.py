@@ -120,7 +120,18 @@ class Fleet:
         key = self.provisioner.issue(vehicle_id, "vehicle")
         proc = self._spawn(
             vehicle_id,
-            ["vehicle", *self._common(key), "--zone", self.zone.zone, "--base-id", BASE_ID, "--model", model],
+            [
+                "vehicle",
+                *self._common(key),
+                "--zone",
+                self.zone.zone,
+                "--base-id",
+                BASE_ID,
+                "--model",
+                model,
+                "--config",
+                str(self.config_path),
+            ],
         )
         self.started_counts["vehicles"] += 1
         if wait:

@@ -13,7 +13,7 @@ rule. Example (configs/paper_case1.toml)::
     lo_kmh = 5.0
     hi_kmh = 140.0
     arithmetic = "ring"     # ring | real (the paper's splitting, for figures only)
-    mask = "affine"         # affine (public mapping) | group | group-permuted
+    mask = "affine"         # group (default) | group-permuted | affine (public mapping)
     mapping = [1.0, 0.0]    # g(x) = a x + b for mask = "affine"
     frac_bits = 16
     cost_bound = 1.0e6      # public bound on |f_i(s)|: proves the ring sum cannot overflow
@@ -21,6 +21,12 @@ rule. Example (configs/paper_case1.toml)::
     [graph]
     topology = "ring"       # ring | complete | random-out | bridge
     out_degree = 2          # random-out: shares per vehicle; bridge: at most this many (0: all)
+
+    [policy]                # what a vehicle accepts in an announce (mpccsas/policy.py)
+    masks = ["affine"]      # default ["group", "group-permuted"]; must include [round] mask
+    min_members = 3         # rounds with fewer members are refused (the base skips them)
+    min_out = 1             # out-neighbours that are vehicles, not the dummy
+    advice_kmh = [5.0, 140.0]  # the road's safe band: advice outside it is never adopted
 
     [[fleet]]               # static fleets: ids are <model>-<n>, n = 1..count
     model = "R004"
@@ -38,6 +44,7 @@ from mpccsas.basestation import RoundParams
 from mpccsas.errors import ConfigError
 from mpccsas.grid import SpeedGrid
 from mpccsas.messages import Arithmetic, MaskMode, valid_id
+from mpccsas.policy import DEFAULT_MASKS, GraphCheck, Policy
 
 TOPOLOGIES = ("ring", "complete", "random-out", "bridge")
 HIGHWAY_TABLES = frozenset({"road", "simulation", "vehicle_types", "participation", "coverage", "v2v"})
@@ -55,6 +62,18 @@ class GraphConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class PolicyConfig:
+    """The zone file's ``[policy]``: what its vehicles accept (the base station reads it too, to
+    announce only rounds they accept)."""
+
+    masks: frozenset[MaskMode] = DEFAULT_MASKS
+    min_members: int = 3
+    min_out: int = 1
+    advice_kmh: tuple[float, float] | None = None
+    """None: the grid's range."""
+
+
+@dataclass(frozen=True, slots=True)
 class FleetEntry:
     model: str
     count: int
@@ -67,10 +86,22 @@ class ZoneConfig:
     graph: GraphConfig = field(default_factory=GraphConfig)
     period_s: float = 1.0
     fleet: tuple[FleetEntry, ...] = ()
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
 
     @property
     def zone(self) -> str:
         return self.round.zone
+
+    def vehicle_policy(self, graph_check: GraphCheck | None = None) -> Policy:
+        """The policy a vehicle of this zone holds: ``[policy]``, and ``[round]``'s public
+        parameters (grid, cost bound, arithmetic, mapping), which an announce must repeat."""
+        r, p = self.round, self.policy
+        band = p.advice_kmh or (r.grid.lo_kmh, r.grid.hi_kmh)
+        return Policy(
+            masks=p.masks, min_members=p.min_members, min_out=p.min_out, advice_kmh=band, zone=r.zone,
+            grid=r.grid, cost_bound=r.cost_bound, arithmetic=r.arithmetic, mapping=(r.affine_a, r.affine_b),
+            graph_check=graph_check,
+        )  # fmt: skip
 
     def vehicle_ids(self) -> list[tuple[str, str]]:
         """``(id, model)`` of the static fleet, ids ``<model>-<n>`` in config order."""
@@ -98,7 +129,7 @@ def _only(table: dict[str, Any], allowed: set[str], where: str) -> None:
 
 def parse(data: dict[str, Any], name: str = "<config>") -> ZoneConfig:
     # The highway demo keeps its scenario tables (nodes/highway_config.py) in the same file.
-    _only(data, {"zone", "round", "graph", "fleet", *HIGHWAY_TABLES}, name)
+    _only(data, {"zone", "round", "graph", "fleet", "policy", *HIGHWAY_TABLES}, name)
     zone = data.get("zone", {})
     rnd = data.get("round", {})
     graph = data.get("graph", {})
@@ -116,7 +147,7 @@ def parse(data: dict[str, Any], name: str = "<config>") -> ZoneConfig:
         raise ConfigError(f"round.mapping: must be [a, b], got {mapping!r}")
     try:
         arithmetic = Arithmetic(_get(rnd, "arithmetic", str, "round", "ring"))
-        mask = MaskMode(_get(rnd, "mask", str, "round", "affine"))
+        mask = MaskMode(_get(rnd, "mask", str, "round", "group"))
     except ValueError as exc:
         raise ConfigError(f"round: {exc}") from exc
     grid = SpeedGrid(
@@ -151,9 +182,40 @@ def parse(data: dict[str, Any], name: str = "<config>") -> ZoneConfig:
         if count < 1:
             raise ConfigError(f"{where}.count: must be >= 1, got {count}")
         fleet.append(FleetEntry(model, count))
+    policy = _policy(data.get("policy", {}), params)
     return ZoneConfig(
-        name, params, GraphConfig(topology, out_degree, _get(graph, "seed", int, "graph", 0)), period, tuple(fleet)
+        name,
+        params,
+        GraphConfig(topology, out_degree, _get(graph, "seed", int, "graph", 0)),
+        period,
+        tuple(fleet),
+        policy,
     )
+
+
+def _policy(table: dict[str, Any], params: RoundParams) -> PolicyConfig:
+    if not isinstance(table, dict):
+        raise ConfigError("policy: must be a table")
+    _only(table, {"masks", "min_members", "min_out", "advice_kmh"}, "policy")
+    names = _get(table, "masks", list, "policy", sorted(m.value for m in DEFAULT_MASKS))
+    try:
+        masks = frozenset(MaskMode(n) for n in names)
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f"policy.masks: {exc}; allowed: {[m.value for m in MaskMode]}") from exc
+    if params.mask not in masks:
+        raise ConfigError(f"policy.masks: the zone's own mask {params.mask.value!r} must be allowed, got {names}")
+    min_members = _get(table, "min_members", int, "policy", 3)
+    min_out = _get(table, "min_out", int, "policy", 1)
+    if min_members < 1 or min_out < 0:
+        raise ConfigError(f"policy: min_members must be >= 1 and min_out >= 0, got {min_members}, {min_out}")
+    band = table.get("advice_kmh")
+    if band is not None:
+        ok = isinstance(band, list) and len(band) == 2 and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) for x in band)  # fmt: skip
+        if not ok or not 0 <= band[0] < band[1]:
+            raise ConfigError(f"policy.advice_kmh: must be [lo, hi] km/h with 0 <= lo < hi, got {band!r}")
+        band = (float(band[0]), float(band[1]))
+    return PolicyConfig(masks, min_members, min_out, band)
 
 
 def load(path: Path) -> ZoneConfig:

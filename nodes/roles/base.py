@@ -14,8 +14,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from mpccsas import codec
 from mpccsas.basestation import BaseStationMachine
 from mpccsas.errors import ConfigError, MpccsasError
@@ -25,8 +23,9 @@ from mpccsas.messages import MESSAGE_TYPES, Announce, valid_id
 from nodes.net import lifecycle, topics, zconfig
 from nodes.net.keys import load
 from nodes.net.runtime import Item, NodeRuntime, run_loop
-from nodes.net.zone_config import GraphConfig, ZoneConfig
+from nodes.net.zone_config import ZoneConfig
 from nodes.net.zone_config import load as load_zone
+from nodes.roles.topology import round_members_for
 
 DEFAULT_DUMMY = "dummy"
 MAX_PENDING = 4096
@@ -53,28 +52,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "snapshot the SUMO bridge publishes (lockstep with the simulation)",
     )
     parser.add_argument("--log-level", default="INFO", help="log level of this node (default INFO)")
-
-
-def build_graph(members: list[str], cfg: GraphConfig, round_hint: int, bridge: dict[str, list[str]] | None) -> Digraph:
-    """The graph snapshot a round uses over ``members`` (sorted ids)."""
-    if cfg.topology == "ring":
-        return Digraph.ring(members)
-    if cfg.topology == "complete":
-        return Digraph.from_edges(members, {v: [u for u in members if u != v] for v in members})
-    # random-out: out_degree picks among all other members; bridge: the radio neighbours the
-    # SUMO bridge published, at most out_degree of them (0: all). A fresh pick every round.
-    rng = np.random.default_rng([cfg.seed, round_hint])
-    known = set(members)
-    out: dict[str, list[str]] = {}
-    for v in members:
-        if cfg.topology == "random-out":
-            candidates = [u for u in members if u != v]
-        else:
-            candidates = [u for u in (bridge or {}).get(v, []) if u in known and u != v]
-        if cfg.out_degree and len(candidates) > cfg.out_degree:
-            candidates = [str(u) for u in rng.choice(candidates, size=cfg.out_degree, replace=False)]
-        out[v] = candidates
-    return Digraph.from_edges(members, out)
 
 
 @dataclass(slots=True)
@@ -112,6 +89,9 @@ class BaseNode:
     step_since: float = 0.0
     checkin_timeout_s: float = 3.0
     timing: _Timing = field(default_factory=_Timing)
+    sat_out: int = 0
+    """Member-rounds left out because the vehicles' policy would refuse them (no vehicle to
+    share with, or too few members)."""
 
     def on_item(self, item: Item) -> None:
         if item.tag == "member":
@@ -229,14 +209,20 @@ class BaseNode:
         return max(self.next_round_at - now, 0.0)
 
     def _start_round(self, now: float) -> None:
-        members = self.round_members()
+        present = self.round_members()
+        rid = self.machine.next_round_id
+        # Only rounds the vehicles' policy accepts: members without a vehicle to share with sit
+        # out, and too small a group gets no round (its members would be exposed).
+        members, graph = round_members_for(present, self.zone.graph, self.zone.policy, rid, self.bridge_graph)
+        self.sat_out += len(present) - len(members)
         if not members:
             # Nobody to advise this step: say so, so a lockstep bridge does not wait.
             self.timing = _Timing(time.time(), self.bridge_epoch)
-            self._report(-1, "empty", (), reason="no members", wire_index=-1)
+            reason = "no members" if not present else f"{len(present)} present, too few for the policy"
+            self._report(-1, "empty", (), reason=reason, wire_index=-1)
+            if self.schedule == "period":
+                self.next_round_at = now + self.period_s
             return
-        rid = self.machine.next_round_id
-        graph = build_graph(members, self.zone.graph, rid, self.bridge_graph)
         self.started = True
         self.next_round_at = now + self.period_s
         try:
@@ -284,7 +270,7 @@ class BaseNode:
             "t_announce": self.timing.announce_wall, "t_end": time.time(), "epoch": self.timing.epoch,
             "M": a.grid_m if a is not None else 0, "dummy": a.dummy if a is not None else None,
             "aggregate_bytes": self.timing.aggregate_bytes, "control_bytes": self.timing.control_bytes,
-            "min_coalition": min(self.timing.coalitions.values(), default=0),
+            "min_coalition": min(self.timing.coalitions.values(), default=0), "sat_out": self.sat_out,
             "exposed_to_base": sorted(v for v, n in self.timing.coalitions.items() if n <= 1),
         }  # fmt: skip
         self.rt.publish_report(topics.report(self.rt.zone), "report", body)

@@ -14,14 +14,17 @@ from collections.abc import Callable
 from pathlib import Path
 
 from mpccsas.errors import ConfigError, MpccsasError
-from mpccsas.events import Advice, Output, Rejected, RoundFailed
+from mpccsas.events import Advice, Clipped, Output, Refused, Rejected, RoundFailed
 from mpccsas.messages import MESSAGE_TYPES, Abort, Announce, Message, Result, Share
+from mpccsas.policy import Policy
 from mpccsas.sharing import bytes_source
 from mpccsas.vehicle import ParticipantMachine, VehicleMachine
 from nodes.net import lifecycle, topics, zconfig
 from nodes.net.keys import load
 from nodes.net.runtime import Item, NodeRuntime, run_loop
+from nodes.net.zone_config import load as load_zone
 from nodes.roles.models import resolve_model
+from nodes.roles.topology import graph_check
 
 MAX_WAIT_S = 1.0
 """Longest the loop blocks without a message; a stop signal delivered to one of zenoh's
@@ -41,6 +44,13 @@ def add_common(parser: argparse.ArgumentParser) -> None:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_common(parser)
     parser.add_argument("--model", required=True, help="cost model (e.g. R011, bimodal, sumo:HBEFA4/PC_petrol_Euro-4)")
+    parser.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="the zone TOML: its [round] and [policy] are what this vehicle accepts in an announce "
+        "(without it: group masks only, at least 3 members, any grid and bound)",
+    )
 
 
 class ParticipantNode:
@@ -89,6 +99,10 @@ class ParticipantNode:
                 self.rt.log.info("round %d failed: %s", o.round_id, o.reason)
             elif isinstance(o, Rejected):
                 self.rt.reject(f"early share from {o.sender}: {o.reason}")
+            elif isinstance(o, Refused):
+                self.rt.count(f"policy_{o.reason}", f"round {o.round_id}: refused by this vehicle's policy")
+            elif isinstance(o, Clipped):
+                self.rt.counters.add("clipped_points", o.points)
             elif isinstance(o, MESSAGE_TYPES):
                 sent = self.rt.send(o)
                 if isinstance(o, Share):
@@ -133,12 +147,15 @@ def serve(args: argparse.Namespace, role: str, make_machine: MachineFactory) -> 
 
 def run(args: argparse.Namespace) -> int:
     model = resolve_model(args.model)
+    zone = load_zone(args.config) if args.config is not None else None
+    if zone is not None and zone.zone != args.zone:
+        raise ConfigError(f"--config: {args.config} is zone {zone.zone!r}, --zone is {args.zone!r}")
 
     def make(rt: NodeRuntime, a: argparse.Namespace) -> ParticipantMachine:
         # Shares must come from a CSPRNG: os.urandom, not a seeded Generator.
         draw = bytes_source(os.urandom)
-        return VehicleMachine(
-            rt.keys.identity.node_id, a.base_id, model, rt.keyring, draw, group_secret=rt.keys.group_secret
-        )
+        me = rt.keys.identity.node_id
+        policy = Policy() if zone is None else zone.vehicle_policy(graph_check(zone.graph, me))
+        return VehicleMachine(me, a.base_id, model, rt.keyring, draw, group_secret=rt.keys.group_secret, policy=policy)
 
     return serve(args, "vehicle", make)

@@ -53,6 +53,7 @@ HANDLERS = ("base", "vehicle", "dummy", "observer", "bridge")
 def _zone_config() -> Any:
     return parse({"zone": {"id": ZONE, "period_s": 0.5, "timeout_s": 1.0},
                   "round": {"m": 8, "lo_kmh": 5.0, "hi_kmh": 140.0, "mask": "affine", "mapping": [1.0, 0.0]},
+                  "policy": {"masks": ["affine"], "min_members": 1},
                   "graph": {"topology": "ring"}, "fleet": [{"model": "R004", "count": 1}]})  # fmt: skip
 
 

@@ -662,6 +662,8 @@ m = 20
 mask = "group"
 [graph]
 topology = "ring"
+[policy]
+min_members = 2
 [[fleet]]
 model = "R004"
 count = 1
@@ -690,7 +692,10 @@ def test_real_rounds_complete_through_the_acl_router(procs: ProcSet, certs: Path
 
     node("dummy", "dummy").wait_ready(NODE_READY_S)
     node("base", "base", "--config", str(config), "--min-members", "2").wait_ready(NODE_READY_S)
-    vehicles = [node("vehicle", "R004-1", "--model", "R004"), node("vehicle", "R005-1", "--model", "R005")]
+    vehicles = [
+        node("vehicle", "R004-1", "--model", "R004", "--config", str(config)),
+        node("vehicle", "R005-1", "--model", "R005", "--config", str(config)),
+    ]
     for vehicle in vehicles:
         vehicle.wait_ready(NODE_READY_S)
     advised: set[str] = set()

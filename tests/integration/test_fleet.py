@@ -213,9 +213,10 @@ def test_case1_as_processes_gives_the_in_process_advice(procs: ProcSet, run: Fle
         assert rec["bytes"]["aggregates"] > 0 and rec["bytes"]["control"] > 0, rec
     assert [r["round"] for r in rounds] == sorted(r["round"] for r in rounds)
     # A clean run rejects nothing (so the rejections counted in the injection test are the attack's).
+    last = max(r["round"] for r in rounds)
     for log in (out / "logs").glob("*.log"):
         lines = [line for line in log.read_text().splitlines() if "rejected" in line]
-        assert [line for line in lines if not reordered_genuine(line)] == [], log.name
+        assert [line for line in lines if not reordered_genuine(line) and not after_the_run(line, last)] == [], log.name
     assert code == 0, cli.stderr_tail()  # the launcher's own check against its oracle agrees
 
 

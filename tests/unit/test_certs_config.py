@@ -13,7 +13,7 @@ from mpccsas.auth import Identity, KeyDirectory
 from mpccsas.errors import AuthError, CodecError, ConfigError
 from nodes.net import keys, reports
 from nodes.net.zone_config import GraphConfig, load, parse
-from nodes.roles.base import build_graph
+from nodes.roles.topology import build_graph
 
 
 def test_certificate_round_trip_and_forgeries() -> None:

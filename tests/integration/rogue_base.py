@@ -1,0 +1,133 @@
+"""A base station that cheats, as a real process: ``python -m tests.integration.rogue_base ...``.
+
+It holds the zone's genuine base key (so every announce it signs verifies), waits for the
+vehicles' member tokens, then announces, one after the other, the rounds a curious base would
+use to read curves: a one-member round under the public mask a=1, b=0; a downgrade from the
+zone's group mask to affine; a graph in which every member's only out-neighbour is the dummy;
+a 2-point grid; a probing cost_bound; an edited graph. After each it listens for a while on
+``share/*`` and ``aggregate`` and counts what the vehicles sent for that round. Last comes one
+honest announce (the control: the vehicles must take part in it, or the test proves nothing).
+
+Prints ``READY`` when the vehicles are in, then one ``EVENT {"event": "attack", "name": ...,
+"round": ..., "shares": n, "aggregates": n}`` per announce.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import queue
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from mpccsas import codec
+from mpccsas.auth import Keyring
+from mpccsas.basestation import BaseStationMachine
+from mpccsas.errors import MpccsasError
+from mpccsas.graph import Digraph
+from mpccsas.messages import Announce, MaskMode
+from nodes.net import keys as keyfiles
+from nodes.net import lifecycle, topics, zconfig
+from nodes.net.zone_config import load as load_zone
+from nodes.roles.topology import build_graph
+
+LISTEN_S = 1.5
+
+
+def _emit(event: str, **fields: Any) -> None:
+    sys.stdout.write("EVENT " + json.dumps({"event": event, **fields}, sort_keys=True) + "\n")
+    sys.stdout.flush()
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m tests.integration.rogue_base")
+    p.add_argument("--connect", required=True)
+    p.add_argument("--config", type=Path, required=True)
+    p.add_argument("--key", type=Path, required=True)
+    p.add_argument("--vehicles", type=int, required=True)
+    args = p.parse_args(argv)
+    zone = load_zone(args.config)
+    keys = keyfiles.load(args.key)
+    lifecycle.install_signal_handlers()
+    inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+    tokens: queue.SimpleQueue[str] = queue.SimpleQueue()
+    members: set[str] = set()
+    with lifecycle.open_session(zconfig.build_config(zconfig.client_options([args.connect]))) as session:
+        z = zone.zone
+        cert = keys.cert
+        held = [
+            session.declare_queryable(topics.cert(z, "base"), lambda q: q.reply(q.key_expr, cert)),
+            session.declare_subscriber(f"mpccsas/{z}/share/*", lambda s: inbox.put(("share", s.payload.to_bytes()))),
+            session.declare_subscriber(topics.aggregate(z), lambda s: inbox.put(("aggregate", b""))),
+            session.liveliness().declare_subscriber(
+                topics.member(z), lambda s: tokens.put(topics.last_chunk(str(s.key_expr))), history=True
+            ),
+        ]
+        deadline = time.monotonic() + 60.0
+        while len(members) < args.vehicles:
+            members.add(tokens.get(timeout=max(deadline - time.monotonic(), 0.01)))
+        ids = sorted(members)
+        lifecycle.ready("rogue-base", members=ids)
+        ring = Keyring(keys.identity, _directory_with_self(keys), z)
+        machine = BaseStationMachine("base", zone.round, dummy_id="dummy", first_round=time.time_ns() // 1_000_000)
+
+        def announce(names: list[str], graph: Digraph) -> Announce:
+            (a,) = [m for m in machine.start_round(names, graph, time.monotonic()) if isinstance(m, Announce)]
+            return a
+
+        honest_graph = build_graph(ids, zone.graph, machine.next_round_id, None)
+        attacks: list[tuple[str, Announce]] = []
+        lone = announce(ids[:1], Digraph.from_edges(ids[:1], {}))
+        attacks.append(("one member, public mask 1x+0",
+                        dataclasses.replace(lone, mask=MaskMode.AFFINE, affine_a=1.0, affine_b=0.0)))  # fmt: skip
+        honest = announce(ids, honest_graph)
+        attacks.append(
+            ("mask downgrade", dataclasses.replace(honest, mask=MaskMode.AFFINE, affine_a=1.0, affine_b=0.0))
+        )
+        attacks.append(("every member shares only with the dummy",
+                        announce(ids, Digraph.from_edges(ids, {v: [] for v in ids}))))  # fmt: skip
+        probe = announce(ids, build_graph(ids, zone.graph, machine.next_round_id, None))
+        attacks.append(("2-point grid", dataclasses.replace(probe, grid_m=2, grid_lo_kmh=70.0, grid_hi_kmh=71.0)))
+        probe = announce(ids, build_graph(ids, zone.graph, machine.next_round_id, None))
+        attacks.append(("cost_bound probe", dataclasses.replace(probe, cost_bound=512.0)))
+        edited = {v: [ids[i - 1]] for i, v in enumerate(ids)}  # the ring reversed: no member's configured edge
+        attacks.append(("graph edit", announce(ids, Digraph.from_edges(ids, edited))))
+        attacks.append(("honest control", announce(ids, build_graph(ids, zone.graph, machine.next_round_id, None))))
+        for name, a in attacks:
+            session.put(topics.announce(z), ring.pack(a), congestion_control=zenoh.CongestionControl.BLOCK)
+            counts = {"share": 0, "aggregate": 0}
+            until = time.monotonic() + LISTEN_S
+            while (left := until - time.monotonic()) > 0:
+                try:
+                    kind, data = inbox.get(timeout=left)
+                except queue.Empty:
+                    break
+                if kind == "aggregate":
+                    counts["aggregate"] += 1
+                    continue
+                try:
+                    _, message = codec.decode_message(data)
+                except MpccsasError:
+                    continue
+                if getattr(message, "round_id", None) == a.round_id:
+                    counts["share"] += 1
+            _emit("attack", name=name, round=a.round_id, shares=counts["share"], aggregates=counts["aggregate"])
+        del held
+    return 0
+
+
+def _directory_with_self(keys: keyfiles.NodeKeys) -> Any:
+    from mpccsas.auth import KeyDirectory
+
+    directory = KeyDirectory()
+    directory.add(keys.identity.node_id, keys.identity.public_key)
+    return directory
+
+
+if __name__ == "__main__":
+    sys.exit(main())
