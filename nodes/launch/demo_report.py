@@ -111,6 +111,9 @@ def build_report(*, scenario: str, cfg: HighwayConfig, zone: ZoneConfig, seed: i
             # the smallest coalition (base station + neighbours) that could expose a member
             "min_coalition": min((r["min_coalition"] for r in ok if r.get("min_coalition")), default=None),
             "rounds_with_a_member_exposed_to_the_base_alone": sum(1 for r in ok if r.get("exposed_to_base")),
+            # member-rounds the base left out because the vehicles' policy would refuse them
+            # (no vehicle to share with, or too few members): the base's own running count
+            "member_rounds_sat_out": max((_int(v.report, "sat_out") for v in views.values() if v.report), default=0),
         },
         "mask": zone.round.mask.value,
         "coverage_m": [cfg.coverage.start_m, cfg.coverage.end_m],
@@ -192,3 +195,8 @@ def draw_plots(report: dict[str, Any], baseline: dict[str, Any], advised: dict[s
     fig.savefig(paths[3], dpi=110)
     plt.close(fig)
     return paths
+
+
+def _int(report: dict[str, Any], key: str) -> int:
+    value = report.get(key, 0)
+    return value if type(value) is int else 0
