@@ -145,6 +145,21 @@ class Keyring:
             raise AuthError(f"{expected.kind} from {expected.sender!r} is bound to another {wrong}")
         return rest
 
+    def open_from(self, kind: str, sender: str, sealed: bytes) -> tuple[Binding, bytes]:
+        """Open a payload ``sender`` sealed to us whose round we learn only from it (advice):
+        (its binding, the rest). The kind, zone, sender and recipient must be as expected; the
+        caller checks the round against the body. Raises AuthError."""
+        try:
+            plain = self._box(sender).decrypt(sealed)
+        except (nacl.exceptions.CryptoError, ValueError, TypeError) as exc:
+            raise AuthError(f"{kind} from {sender!r} does not open") from exc
+        got, rest = binding.split(plain)
+        want = Binding(kind, self.zone, got.round_id, sender, self.identity.node_id, got.announce)
+        wrong = binding.mismatch(got, want)
+        if wrong is not None:
+            raise AuthError(f"{kind} from {sender!r} is bound to another {wrong}")
+        return got, rest
+
     def sign(self, kind: Kind | str, body: bytes) -> bytes:
         return self.identity.sign(binding.signing_context(str(kind), self.zone) + body)
 

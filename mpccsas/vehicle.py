@@ -45,7 +45,11 @@ F64 = NDArray[np.float64]
 CostFn = Callable[[F64], F64]
 
 MAX_BUFFERED = 1024
-MAX_ROUNDS_AHEAD = 4
+MAX_ROUNDS_AHEAD = 2**20
+"""How far past the last announced round an early share may be (ids come from the base
+station's clock in ms, so a restarted base jumps ahead by its downtime); before any announce,
+any round. The buffer is bounded and every early share is opened first, so only genuine peers
+fill it."""
 
 
 def round_mask(announce: Announce, group_secret: bytes | None) -> masks.Mask:
@@ -256,7 +260,7 @@ class ParticipantMachine:
         return self._round
 
     def _buffer_share(self, s: Share) -> list[Output]:
-        if s.round_id > self._last_round_id + MAX_ROUNDS_AHEAD:
+        if self._last_round_id >= 0 and s.round_id > self._last_round_id + MAX_ROUNDS_AHEAD:
             raise self._error("share for a round too far ahead", s)
         if s.recipient != self.node_id:
             raise self._error("share addressed to another node", s)

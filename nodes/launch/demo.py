@@ -22,7 +22,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from mpccsas.emissions import CostModel
 from mpccsas.errors import ConfigError, MpccsasError
 from nodes.launch.demo_report import build_report, draw_plots
-from nodes.launch.fleet import BASE_ID, DUMMY_ID, Fleet
+from nodes.launch.fleet import BASE_ID, DUMMY_ID, OBSERVER_ID, Fleet
 from nodes.launch.procs import Proc, embedded_router, spawn
 from nodes.net import lifecycle, topics, zconfig
 from nodes.net.output import console, write_json
@@ -131,7 +131,8 @@ def run(args: argparse.Namespace) -> int:
                 baseline_argv = ["bridge", *common, "--no-advice", "--out", str(out / "baseline.json")]
                 _run_child(baseline_argv, "bridge-baseline", logs, 600)
             endpoint, _router = stack.enter_context(embedded_router(logs))
-            fleet = Fleet(zone, args.config, [endpoint], out, zone.period_s, args.log_level)
+            fleet = Fleet(zone, args.config, [endpoint], out, zone.period_s, args.log_level,
+                          advice_to=(BRIDGE_ID, OBSERVER_ID))  # fmt: skip
             stack.callback(fleet.stop)
             schedule = ("--schedule", "period") if args.realtime else ("--schedule", "step")
             fleet.start_services(min_members=1, extra_base_args=schedule)

@@ -68,6 +68,8 @@ class Fleet:
     env: dict[str, str] = field(default_factory=dict)
     """Extra environment of every child (e.g. ``runtime.EXPRESS_ENV``), over this process's."""
     argvs: dict[str, list[str]] = field(default_factory=dict)
+    advice_to: tuple[str, ...] = (OBSERVER_ID,)
+    """Whom the vehicles seal their advice to: the launcher's observer (and, in the demo, the bridge)."""
     restarts: dict[str, int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -131,6 +133,7 @@ class Fleet:
                 model,
                 "--config",
                 str(self.config_path),
+                *(arg for recipient in self.advice_to for arg in ("--advice-to", recipient)),
             ],
         )
         self.started_counts["vehicles"] += 1

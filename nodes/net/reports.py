@@ -17,7 +17,8 @@ import msgpack
 import nacl.exceptions
 
 from mpccsas import binding
-from mpccsas.auth import Identity, KeyDirectory
+from mpccsas.auth import Identity, KeyDirectory, Keyring
+from mpccsas.binding import NO_DIGEST, Binding
 from mpccsas.codec import MAX_STR, Limits, show, unpack_limited
 from mpccsas.errors import AuthError, CodecError
 from mpccsas.messages import MAX_EPOCH, MAX_MEMBERS, valid_id
@@ -40,6 +41,41 @@ def pack(identity: Identity, kind: str, zone: str, body: dict[str, Any]) -> byte
     raw: bytes = msgpack.packb(body, use_bin_type=True)
     sig = identity.sign(binding.signing_context(kind, zone) + raw)
     return msgpack.packb({"f": identity.node_id, "b": raw, "s": sig}, use_bin_type=True)  # type: ignore[no-any-return]
+
+
+ADVICE_LIMITS = Limits(max_bin_len=4096, max_array_len=0, max_map_len=4)
+
+
+def seal_advice(keyring: Keyring, recipient: str, round_id: int, body: dict[str, Any]) -> bytes:
+    """A vehicle's advice, sealed to ``recipient`` (its car's driver): nobody else, the router and
+    the base station included, reads the speed. Layout: msgpack ``{"f": sender, "t": recipient,
+    "b": bin(sealed binding header + msgpack body)}``."""
+    bound = Binding("advice", keyring.zone, round_id, keyring.identity.node_id, recipient, NO_DIGEST)
+    sealed = keyring.seal(bound, msgpack.packb(body, use_bin_type=True))
+    return msgpack.packb({"f": keyring.identity.node_id, "t": recipient, "b": sealed}, use_bin_type=True)  # type: ignore[no-any-return]
+
+
+def advice_sender(data: bytes, me: str) -> str:
+    """Who sealed an advice frame to ``me`` (before opening it). Raises CodecError."""
+    outer = unpack_limited(data, "advice", ADVICE_LIMITS)
+    if type(outer) is not dict or set(outer) != {"f", "t", "b"} or type(outer["b"]) is not bytes:
+        raise CodecError("advice: expected a map with keys f, t, b")
+    if not valid_id(outer["f"]) or outer["t"] != me:
+        raise CodecError(f"advice: not sealed to us (from {show(outer['f'])} to {show(outer['t'])})")
+    return outer["f"]  # type: ignore[no-any-return]
+
+
+def open_advice(keyring: Keyring, data: bytes) -> tuple[str, dict[str, Any]]:
+    """Open an advice frame sealed to us: (vehicle, body). Raises CodecError or AuthError."""
+    sender = advice_sender(data, keyring.identity.node_id)
+    bound, raw = keyring.open_from("advice", sender, unpack_limited(data, "advice", ADVICE_LIMITS)["b"])
+    body = unpack_limited(raw, "advice", BODY_LIMITS)
+    if type(body) is not dict:
+        raise CodecError("advice: body is not a map")
+    check("advice", body)
+    if body["r"] != bound.round_id:
+        raise AuthError(f"advice from {sender!r}: body and binding disagree on the round")
+    return sender, body
 
 
 def claimed_sender(data: bytes) -> str:

@@ -324,6 +324,24 @@ class NodeRuntime:
             self.count("auth", f"{kind} from {claimed}: {exc}", item.payload)
         return None
 
+    def decode_advice(self, item: Item) -> tuple[str, dict[str, Any]] | None:
+        """Open an advice frame sealed to us (nodes/net/reports.py) like :meth:`decode`."""
+        try:
+            claimed = reports.advice_sender(item.payload, self.keys.identity.node_id)
+        except CodecError as exc:
+            self.count("malformed", f"advice: {exc}", item.payload)
+            return None
+        if claimed not in self.directory:
+            self._park(claimed, item)
+            return None
+        try:
+            return reports.open_advice(self.keyring, item.payload)
+        except CodecError as exc:
+            self.count("malformed", f"advice from {claimed}: {exc}", item.payload)
+        except AuthError as exc:
+            self.count("auth", f"advice from {claimed}: {exc}", item.payload)
+        return None
+
     def count(self, reason: str, detail: str = "", payload: bytes | None = None) -> None:
         """Count a rejection; log the first few of each reason, then one in LOG_EVERY (a flood
         must not become a flood of log lines). ``detail`` is cut to 200 characters."""

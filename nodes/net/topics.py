@@ -6,7 +6,8 @@
     mpccsas/<zone>/aggregate           vehicle -> base   Aggregate (sealed to the base station)
     mpccsas/<zone>/member/<id>         liveliness token of a vehicle that opted in
     mpccsas/<zone>/cert/<id>           queryable: the node's CA-signed certificate
-    mpccsas/<zone>/advice/<id>         vehicle -> its car (bridge/launcher): the adopted speed
+    mpccsas/<zone>/advice/<id>/<to>    vehicle -> its car's driver (bridge/launcher): the adopted
+                                       speed, sealed to <to>
     mpccsas/<zone>/report              base -> observers: one record per finished round
     mpccsas/<zone>/graph               bridge -> base: V2V graph snapshot of the zone, with an epoch
     mpccsas/<zone>/positions           bridge -> launcher: positions and participating cars
@@ -54,8 +55,8 @@ def cert(zone: str, node_id: str = "*") -> str:
     return f"{PREFIX}/{zone}/cert/{node_id}"
 
 
-def advice(zone: str, node_id: str = "*") -> str:
-    return f"{PREFIX}/{zone}/advice/{node_id}"
+def advice(zone: str, node_id: str = "*", recipient: str = "*") -> str:
+    return f"{PREFIX}/{zone}/advice/{node_id}/{recipient}"
 
 
 def report(zone: str) -> str:

@@ -67,11 +67,13 @@ class Observer:
         self.sniff = sniff
         self.last_announced = -1
         self.rounds: dict[int, RoundView] = {}
+        # Vehicles seal their advice to us: they fetch our certificate.
+        rt.serve_certificate()
         if sniff:
             rt.subscribe(f"{topics.zone_root(rt.zone)}/**", "zone")
         else:
             rt.subscribe(topics.report(rt.zone), "report")
-            rt.subscribe(topics.advice(rt.zone), "advice")
+            rt.subscribe(topics.advice(rt.zone, "*", rt.keys.identity.node_id), "advice")
 
     @property
     def rejected(self) -> dict[str, int]:
@@ -123,7 +125,7 @@ class Observer:
             v.bytes[cls] += len(item.payload)
             v.messages[cls] += 1
         elif what in ("report", "advice"):
-            decoded = self.rt.decode_report(item, what)
+            decoded = self.rt.decode_report(item, what) if what == "report" else self.rt.decode_advice(item)
             if decoded is None:
                 return
             sender, body = decoded
@@ -136,7 +138,7 @@ class Observer:
                     v.bytes["control"] = _count(body, "control_bytes")
                     v.messages["aggregates"] = len(body["members"]) + (1 if body.get("dummy") else 0)
                     v.messages["control"] = 2 if body["status"] in ("ok", "aborted") else 0
-            elif what == "advice" and sender == topics.last_chunk(item.key) and self.rt.roles.get(sender) == "vehicle":
+            elif what == "advice" and sender == _advice_vehicle(item.key) and self.rt.roles.get(sender) == "vehicle":
                 v = self.view(body["r"])
                 if sender not in v.advice and not self.sniff:
                     v.bytes["shares"] += _count(body, "share_bytes")
@@ -144,6 +146,12 @@ class Observer:
                 v.advice[sender] = body
             else:
                 self.rt.count("role", f"{what} from {sender} on {item.key}")
+
+
+def _advice_vehicle(key: str) -> str:
+    """The vehicle an ``advice/<vehicle>/<recipient>`` key names."""
+    parts = key.split("/")
+    return parts[-2] if len(parts) >= 2 else ""
 
 
 def _count(body: dict[str, Any], key: str) -> int:

@@ -12,6 +12,7 @@ import os
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from mpccsas.errors import ConfigError, MpccsasError
 from mpccsas.events import Advice, Clipped, Output, Refused, Rejected, RoundFailed
@@ -19,7 +20,7 @@ from mpccsas.messages import MESSAGE_TYPES, Abort, Announce, Message, Result, Sh
 from mpccsas.policy import Policy
 from mpccsas.sharing import bytes_source
 from mpccsas.vehicle import ParticipantMachine, VehicleMachine
-from nodes.net import lifecycle, topics, zconfig
+from nodes.net import lifecycle, reports, topics, zconfig
 from nodes.net.keys import load
 from nodes.net.runtime import Item, NodeRuntime, run_loop
 from nodes.net.zone_config import load as load_zone
@@ -45,6 +46,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_common(parser)
     parser.add_argument("--model", required=True, help="cost model (e.g. R011, bimodal, sumo:HBEFA4/PC_petrol_Euro-4)")
     parser.add_argument(
+        "--advice-to",
+        action="append",
+        default=[],
+        metavar="ID",
+        help="who drives this car (the SUMO bridge, a launcher): the adopted advice is sealed to each "
+        "(repeatable; none: the advice stays in this node)",
+    )
+    parser.add_argument(
         "--config",
         type=Path,
         default=None,
@@ -56,10 +65,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 class ParticipantNode:
     """Feeds authenticated frames to a vehicle or dummy machine and publishes what it returns."""
 
-    def __init__(self, rt: NodeRuntime, machine: ParticipantMachine, base_id: str) -> None:
+    def __init__(
+        self, rt: NodeRuntime, machine: ParticipantMachine, base_id: str, advice_to: tuple[str, ...] = ()
+    ) -> None:
         self.rt = rt
         self.machine = machine
         self.base_id = base_id
+        self.advice_to = advice_to
         self.me = rt.keys.identity.node_id
         self.shares_put: dict[int, tuple[int, int]] = {}  # round -> (shares, bytes) we put
 
@@ -94,7 +106,7 @@ class ParticipantNode:
                 count, size = self.shares_put.pop(o.round_id, (0, 0))
                 body = {"r": o.round_id, "speed": o.speed_kmh, "idx": o.grid_index, "t": t_wall,
                         "share_count": count, "share_bytes": size}  # fmt: skip
-                self.rt.publish_report(topics.advice(self.rt.zone, self.me), "advice", body)
+                self._send_advice(o.round_id, body)
             elif isinstance(o, RoundFailed):
                 self.rt.log.info("round %d failed: %s", o.round_id, o.reason)
             elif isinstance(o, Rejected):
@@ -110,6 +122,18 @@ class ParticipantNode:
                         self.shares_put.clear()
                     count, size = self.shares_put.get(o.round_id, (0, 0))
                     self.shares_put[o.round_id] = (count + 1, size + sent)
+
+    def _send_advice(self, round_id: int, body: dict[str, Any]) -> None:
+        """Sealed to each driver of this car (never in plaintext: the speed says which grid
+        position won, which a permuted round hides from the base station)."""
+        for recipient in self.advice_to:
+            if not self.rt.knows(recipient):
+                # Asked for at start; never waited for on the round's path.
+                self.rt.request_keys([recipient])
+                self.rt.count("advice_undelivered", f"round {round_id}: no certificate for {recipient} yet")
+                continue
+            data = reports.seal_advice(self.rt.keyring, recipient, round_id, body)
+            self.rt.publish(topics.advice(self.rt.zone, self.me, recipient), data)
 
     def on_tick(self) -> float:
         now = time.monotonic()
@@ -130,10 +154,11 @@ def serve(args: argparse.Namespace, role: str, make_machine: MachineFactory) -> 
         config = zconfig.build_config(zconfig.options_from_args(args, mode="client"))
         with lifecycle.open_session(config) as session:
             rt = NodeRuntime(session, args.zone, keys, log)
-            node = ParticipantNode(rt, make_machine(rt, args), args.base_id)
+            advice_to = tuple(getattr(args, "advice_to", None) or ())
+            node = ParticipantNode(rt, make_machine(rt, args), args.base_id, advice_to)
             rt.subscribe(topics.base_broadcasts(args.zone), "base", kind="announce")
             rt.subscribe(topics.share(args.zone, node.me), "share")
-            rt.request_keys([args.base_id])
+            rt.request_keys([args.base_id, *advice_to])
             rt.serve_certificate()
             if role == "vehicle":
                 # After the certificate queryable: whoever sees the token can fetch our key.

@@ -155,14 +155,14 @@ class Bridge:
 
     def _on_item(self, item: Item) -> None:
         assert self.rt is not None
-        decoded = self.rt.decode_report(item, item.tag)
+        decoded = self.rt.decode_report(item, "report") if item.tag == "report" else self.rt.decode_advice(item)
         if decoded is None:
             return
         sender, body = decoded
         role = self.rt.roles.get(sender)
         if item.tag == "report" and sender == self.base_id and role == "base":
             self.reports[body["epoch"]] = body
-        elif item.tag == "advice" and sender == topics.last_chunk(item.key) and role == "vehicle":
+        elif item.tag == "advice" and sender == item.key.split("/")[-2] and role == "vehicle":
             self.advice[sender] = (body["r"], body["speed"])
         else:
             self.rt.count("role", f"{item.tag} from {sender}, a {role} node, on {item.key}")
@@ -253,7 +253,7 @@ def _advised(args: argparse.Namespace, bridge: Bridge, steps: int, log: Any) -> 
         rt = NodeRuntime(session, zone_cfg.zone, keys, log)
         bridge.rt = rt
         rt.subscribe(topics.report(rt.zone), "report")
-        rt.subscribe(topics.advice(rt.zone), "advice")
+        rt.subscribe(topics.advice(rt.zone, "*", keys.identity.node_id), "advice")
         rt.serve_certificate()  # the base and the launcher verify our graphs and positions
         rt.ensure_keys([args.base_id])
         lifecycle.ready("bridge", mode="realtime" if args.realtime else "lockstep", steps=steps, zone=rt.zone)

@@ -468,8 +468,9 @@ def _inject(args: argparse.Namespace) -> int:
             ("report forged key", topics.report(zone), TARGET_OBSERVER,
              reports.pack(fake_base, "report", zone,
                           {"r": r, "status": "ok", "members": [], "reason": "", "idx": 0, "epoch": 0})),
-            ("advice forged key", topics.advice(zone, in_neighbour), TARGET_OBSERVER,
-             reports.pack(impostor, "advice", zone, {"r": r, "speed": 5.0, "idx": 0, "t": time.time()})),
+            ("advice forged key", topics.advice(zone, in_neighbour, "launcher"), TARGET_OBSERVER,
+             msgpack.packb({"f": in_neighbour, "t": "launcher", "b": bytes(Keyring(impostor, directory, zone)
+                           ._box(BASE_ID).encrypt(b"forged advice"))}, use_bin_type=True)),
         ]  # fmt: skip
         for _, key, _, data in payloads:
             sent_payloads.add(data)

@@ -220,7 +220,7 @@ class Flood:
 
     def key(self, kind: str, target: str) -> str:
         if kind in ("share", "advice"):
-            return (topics.share if kind == "share" else topics.advice)(self.zone, target)
+            return topics.share(self.zone, target) if kind == "share" else topics.advice(self.zone, target, "launcher")
         return self.keys[kind]
 
     def body(self, kind: str, sender: str, target: str) -> dict[str, Any]:

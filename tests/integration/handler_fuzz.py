@@ -106,12 +106,12 @@ class Targets:
         rings = {n: Keyring(k.identity, self.rts["vehicle"].directory, ZONE) for n, k in self.keys.items()}
         vec = Vector.of(np.arange(8, dtype=np.uint64))
         sealed = rings[IDS[0]].seal(Binding("share", ZONE, 1, IDS[0], IDS[1], ad), codec.encode_vector(vec))
-        ident = self.keys[IDS[0]].identity
         return [
             rings["base"].pack(a), rings[IDS[0]].pack(Share(1, IDS[0], IDS[1], sealed)),
             rings[IDS[0]].pack(Aggregate(1, IDS[0], vec, "base", ad)),
             rings["base"].pack(Result(1, (2,), a.members, ad)), rings["base"].pack(Abort(1, "x")),
-            reports.pack(ident, "advice", ZONE, {"r": 1, "speed": 50.0, "idx": 2, "t": 0.0}),
+            reports.seal_advice(rings[IDS[0]], "launcher", 1, {"r": 1, "speed": 50.0, "idx": 2, "t": 0.0}),
+            reports.seal_advice(rings[IDS[0]], "bridge", 1, {"r": 1, "speed": 50.0, "idx": 2, "t": 0.0}),
             reports.pack(self.keys["base"].identity, "report", ZONE,
                          {"r": 1, "status": "ok", "members": IDS, "reason": "", "idx": 2, "epoch": 1}),
             reports.pack(self.keys["bridge"].identity, "graph", ZONE, {"epoch": 5, "out": {}, "members": IDS}),

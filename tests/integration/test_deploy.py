@@ -447,7 +447,7 @@ def test_acl_config_restricts_round_control_to_the_base_station() -> None:
         assert all(subjects[s].get("cert_common_names") for s in publishers), f"{key}: a wildcard subject may put"
         assert "anyone" in covering(key, "declare_subscriber", "ingress")
     # Everything else the nodes use stays open to every authenticated node.
-    for key in (topics.share("zone-0", "v1"), topics.aggregate("zone-0"), topics.advice("zone-0", "v1"),
+    for key in (topics.share("zone-0", "v1"), topics.aggregate("zone-0"), topics.advice("zone-0", "v1", "bridge"),
                 topics.report("zone-0"), topics.graph("zone-0"), topics.positions("zone-0")):  # fmt: skip
         assert "anyone" in covering(key, "put", "ingress"), key
     assert "anyone" in covering(topics.member("zone-0", "v1"), "liveliness_token", "ingress")
@@ -682,7 +682,8 @@ def test_real_rounds_complete_through_the_acl_router(procs: ProcSet, certs: Path
     keys = tmp_path / "keys"
     keys_cmd.provision(keys, keys_cmd.plan(keys_cmd_args(config)))
     router = start_tls_router(procs, ROUTER_ACL, certs)
-    observer = procs.spawn(zprobe("sub", topics.advice("zone-0"), *tls_client(router, certs, "observer")), "observer")
+    observer = procs.spawn(zprobe("sub", topics.advice("zone-0"), *tls_client(router, certs, "observer")),
+                           "observer")  # fmt: skip
     observer.wait_ready(READY_S)
 
     def node(kind: str, node_id: str, *extra: str) -> Proc:
@@ -692,15 +693,17 @@ def test_real_rounds_complete_through_the_acl_router(procs: ProcSet, certs: Path
 
     node("dummy", "dummy").wait_ready(NODE_READY_S)
     node("base", "base", "--config", str(config), "--min-members", "2").wait_ready(NODE_READY_S)
+    # The advice is sealed to a driver; the base station's certificate is served here, so the
+    # vehicles seal it to the base (the observer only sees the sealed frames cross the ACL).
     vehicles = [
-        node("vehicle", "R004-1", "--model", "R004", "--config", str(config)),
-        node("vehicle", "R005-1", "--model", "R005", "--config", str(config)),
+        node("vehicle", "R004-1", "--model", "R004", "--config", str(config), "--advice-to", "base"),
+        node("vehicle", "R005-1", "--model", "R005", "--config", str(config), "--advice-to", "base"),
     ]
     for vehicle in vehicles:
         vehicle.wait_ready(NODE_READY_S)
     advised: set[str] = set()
     while advised != {"R004-1", "R005-1"}:
-        advised.add(topics.last_chunk(observer.wait_event("sample", 60.0)["key"]))
+        advised.add(observer.wait_event("sample", 60.0)["key"].split("/")[-2])
 
 
 def keys_cmd_args(config: Path) -> argparse.Namespace:

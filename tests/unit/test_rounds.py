@@ -388,3 +388,17 @@ def test_reflected_shares_never_change_the_advice() -> None:
         (result,) = [o for o in outputs if isinstance(o, Result)]
         advice = [o for v in ids for o in parts[v].handle(result, 0.0, "base") if isinstance(o, Advice)]
         assert {adv.grid_index for adv in advice} == {want}
+
+
+def test_an_early_share_of_the_first_round_is_kept_whatever_its_id() -> None:
+    """Round ids come from the base station's clock (ms): before its first announce a vehicle
+    must buffer a share of round 1.8e12, not refuse it as too far ahead."""
+    fleet = [("a", TABLE_I["R004"]), ("b", TABLE_I["R005"])]
+    rng = np.random.default_rng(0)
+    krs = make_keyrings(["a", "b", "base"], rng)
+    parts = {v: VehicleMachine(v, "base", m, krs[v], numpy_source(rng)) for v, m in fleet}
+    base = BaseStationMachine("base", RoundParams(), first_round=1_797_393_084_112)
+    (a,) = [m for m in base.start_round(["a", "b"], Digraph.ring(["a", "b"]), 0.0) if isinstance(m, Announce)]
+    share = next(m for m in parts["a"].handle(a, 0.0, "base") if isinstance(m, Share))
+    assert parts["b"].handle(share, 0.0, "a") == []
+    assert any(isinstance(m, Aggregate) for m in parts["b"].handle(a, 0.0, "base"))
