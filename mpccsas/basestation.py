@@ -190,6 +190,27 @@ class BaseStationMachine:
         r = self._round
         return (self.phase, self._next_round, () if r is None else tuple(sorted(r.sums)))
 
+    def suspects(self) -> tuple[str, ...]:
+        """Who most likely stalled the current round, from whose aggregates are missing.
+
+        A member that withholds its shares leaves each of its out-neighbours without an
+        aggregate, so it is an in-neighbour of every member missing one: that common
+        in-neighbour is named. If no single member explains every gap (several culprits, or the
+        withholder also kept its own aggregate back), the members missing an aggregate are
+        named. The dummy is never named (it is the base station's own service)."""
+        r = self._round
+        if r is None:
+            return ()
+        a = r.announce
+        missing = [c for c in a.contributors if c not in r.sums]
+        if not missing:
+            return ()
+        common = set(a.members)
+        for y in missing:
+            common &= set(a.in_of(y))
+        named = sorted(common) if common else sorted(missing)
+        return tuple(v for v in named if v != a.dummy)
+
     def missing(self) -> tuple[str, ...]:
         r = self._round
         return () if r is None else tuple(sorted(set(r.announce.contributors) - set(r.sums)))

@@ -28,6 +28,8 @@ from nodes.net.zone_config import load as load_zone
 from nodes.roles.topology import round_members_for
 
 DEFAULT_DUMMY = "dummy"
+EXCLUDE_AFTER = 2
+EXCLUDE_S = 30.0
 MAX_PENDING = 4096
 
 
@@ -89,6 +91,9 @@ class BaseNode:
     step_since: float = 0.0
     checkin_timeout_s: float = 3.0
     timing: _Timing = field(default_factory=_Timing)
+    strikes: dict[str, int] = field(default_factory=dict)
+    """Member -> aborts in a row it was named for (see :meth:`_blame`)."""
+    excluded_until: dict[str, float] = field(default_factory=dict)
     sat_out: int = 0
     """Member-rounds left out because the vehicles' policy would refuse them (no vehicle to
     share with, or too few members)."""
@@ -182,11 +187,13 @@ class BaseNode:
             self.step_since = time.monotonic()
 
     def round_members(self) -> list[str]:
-        """Who a round can include: checked-in members, and in lockstep only those the bridge
-        still sees in the zone (a car that left is being stopped: no point waiting for it)."""
+        """Who a round can include: checked-in members not excluded for stalling, and in
+        lockstep only those the bridge still sees in the zone (a car that left is being
+        stopped: no point waiting for it)."""
+        present = self.members - self.excluded()
         if self.schedule == "step" and self.bridge_members is not None:
-            return sorted(self.members & self.bridge_members)
-        return sorted(self.members)
+            return sorted(present & self.bridge_members)
+        return sorted(present)
 
     def on_tick(self) -> float:
         now = time.monotonic()
@@ -242,16 +249,38 @@ class BaseNode:
         graph = Digraph.from_edges([v for v, _ in a.graph], dict(a.graph))
         return graph.coalition_sizes(base_side=[a.dummy] if a.dummy else [])
 
+    def _blame(self, failed: RoundFailed) -> tuple[str, ...]:
+        """Name who stalled a round that ran out of time; a member named in EXCLUDE_AFTER
+        aborts in a row sits out for EXCLUDE_S, so no single vehicle stops rounds for longer."""
+        if not failed.reason.startswith("deadline passed"):
+            return ()  # a member left, or a newer round: nobody to blame
+        named = self.machine.suspects()
+        now = time.monotonic()
+        for v in named:
+            self.strikes[v] = self.strikes.get(v, 0) + 1
+            if self.strikes[v] >= EXCLUDE_AFTER:
+                self.excluded_until[v] = now + EXCLUDE_S
+                self.strikes.pop(v)
+                self.rt.log.warning("member %s stalled %d rounds in a row: excluded for %.0f s", v,
+                                    EXCLUDE_AFTER, EXCLUDE_S)  # fmt: skip
+        return named
+
+    def excluded(self) -> set[str]:
+        now = time.monotonic()
+        return {v for v, until in self.excluded_until.items() if until > now}
+
     def _emit(self, outputs: list[Output]) -> None:
         for o in outputs:
             if isinstance(o, Decided):
+                self.strikes.clear()  # "in a row": an ok round wipes the slate
                 self._report(
                     o.round_id, "ok", o.members, reason="", wire_index=o.wire_indices[0], ties=len(o.wire_indices)
                 )
             elif isinstance(o, RoundFailed):
                 a = self.machine.current
                 members = a.members if a is not None and a.round_id == o.round_id else ()
-                self._report(o.round_id, "aborted", members, reason=o.reason, wire_index=-1)
+                blamed = self._blame(o)
+                self._report(o.round_id, "aborted", members, reason=o.reason, wire_index=-1, blamed=blamed)
                 # Re-run at once with who is still present (in lockstep: for the same step).
                 self.next_round_at = time.monotonic()
                 self.step_pending = self.schedule == "step"
@@ -261,12 +290,20 @@ class BaseNode:
                 self.timing.control_bytes += self.rt.send(o)
 
     def _report(
-        self, round_id: int, status: str, members: tuple[str, ...], *, reason: str, wire_index: int, ties: int = 0
+        self,
+        round_id: int,
+        status: str,
+        members: tuple[str, ...],
+        *,
+        reason: str,
+        wire_index: int,
+        ties: int = 0,
+        blamed: tuple[str, ...] = (),
     ) -> None:
         a = self.machine.current
         body = {
             "r": round_id, "status": status, "members": list(members), "reason": reason, "idx": wire_index,
-            "ties": ties,
+            "ties": ties, "blamed": list(blamed), "excluded": sorted(self.excluded()),
             "t_announce": self.timing.announce_wall, "t_end": time.time(), "epoch": self.timing.epoch,
             "M": a.grid_m if a is not None else 0, "dummy": a.dummy if a is not None else None,
             "aggregate_bytes": self.timing.aggregate_bytes, "control_bytes": self.timing.control_bytes,

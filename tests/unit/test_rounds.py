@@ -402,3 +402,23 @@ def test_an_early_share_of_the_first_round_is_kept_whatever_its_id() -> None:
     share = next(m for m in parts["a"].handle(a, 0.0, "base") if isinstance(m, Share))
     assert parts["b"].handle(share, 0.0, "a") == []
     assert any(isinstance(m, Aggregate) for m in parts["b"].handle(a, 0.0, "base"))
+
+
+@pytest.mark.parametrize("topology", ["ring", "complete"])
+def test_the_base_names_the_member_that_withheld_its_shares(topology: str) -> None:
+    ids = ["a", "b", "c", "d"]
+    graph = (
+        Digraph.ring(ids)
+        if topology == "ring"
+        else Digraph.from_edges(ids, {v: [u for u in ids if u != v] for v in ids})
+    )
+    base = BaseStationMachine("base", RoundParams(grid=SpeedGrid(5, 140, 8)))
+    (a,) = [m for m in base.start_round(ids, graph, 0.0) if isinstance(m, Announce)]
+    ad = codec.announce_digest(a)
+    withholder = "b"
+    waiting = set(a.out_of(withholder))  # its out-neighbours never get its share
+    for v in ids:
+        if v not in waiting:
+            base.handle(Aggregate(a.round_id, v, Vector.of(np.zeros(8, np.uint64)), "base", ad), 0.0, v)
+    assert base.tick(10.0)  # deadline: aborted
+    assert base.suspects() == (withholder,)
