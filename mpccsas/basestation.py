@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from . import codec, ring
 from .errors import ConfigError, LocalProtocolError, RemoteProtocolError
-from .events import Decided, Output, Phase, RoundFailed
+from .events import Accepted, Decided, Output, Phase, RoundFailed
 from .graph import Digraph
 from .grid import SpeedGrid
 from .messages import Abort, Aggregate, Announce, AnyVec, Arithmetic, MaskMode, Message, Result, kind_of
@@ -75,6 +75,8 @@ class BaseStationMachine:
         self.dummy_id = dummy_id
         self._next_round = first_round
         self._round: _Collect | None = None
+        self.transcript = False
+        """When set, every accepted aggregate also yields an :class:`Accepted` event."""
 
     @property
     def phase(self) -> Phase:
@@ -167,9 +169,12 @@ class BaseStationMachine:
         if vec.dtype != a.dtype or len(vec) != a.grid_m:
             raise error(f"aggregate is {vec.dtype}[{len(vec)}], round needs {a.dtype}[{a.grid_m}]")
         r.sums[message.sender] = vec.array()
+        accepted: list[Output] = (
+            [Accepted(a.round_id, "aggregate", message.sender, tuple(vec.array().tolist()))] if self.transcript else []
+        )
         if len(r.sums) < len(a.contributors):
-            return []
-        return self._decide(r)
+            return accepted
+        return [*accepted, *self._decide(r)]
 
     def member_left(self, member: str, now: float) -> list[Output]:
         """A member vanished: the current round cannot complete correctly, so abort it."""

@@ -74,7 +74,29 @@ class Clipped:
     points: int
 
 
-Event = Advice | Decided | RoundFailed | Rejected | Refused | Clipped
+@dataclass(frozen=True, slots=True)
+class Accepted:
+    """What a party received and accepted (decrypted, for a share): one transcript record.
+
+    ``values``: the vector (ring elements as unsigned ints, or reals) of a share or aggregate;
+    ``index``: the wire positions of a result."""
+
+    round_id: int
+    kind: str
+    sender: str
+    values: tuple[int | float, ...] = ()
+    index: tuple[int, ...] = ()
+
+    def to_json(self) -> dict[str, object]:
+        record: dict[str, object] = {"round": self.round_id, "kind": self.kind, "sender": self.sender}
+        if self.kind in ("share", "aggregate"):
+            record["values"] = list(self.values)
+        if self.kind == "result":
+            record["index"] = list(self.index)
+        return record
+
+
+Event = Advice | Decided | RoundFailed | Rejected | Refused | Clipped | Accepted
 Output = Message | Event
 
 

@@ -17,7 +17,7 @@ import numpy as np
 from .auth import Identity, KeyDirectory, Keyring
 from .basestation import BaseStationMachine
 from .errors import MpccsasError
-from .events import Advice, Clipped, Decided, Output, Refused, Rejected, RoundFailed
+from .events import Accepted, Advice, Clipped, Decided, Output, Refused, Rejected, RoundFailed
 from .graph import Digraph
 from .messages import Abort, Aggregate, Announce, Message, Result, Share, kind_of
 from .vehicle import ParticipantMachine
@@ -31,6 +31,8 @@ class RoundOutcome:
     rejected: list[Rejected] = field(default_factory=list)
     refused: dict[str, Refused] = field(default_factory=dict)
     clipped: dict[str, int] = field(default_factory=dict)
+    transcripts: dict[str, list[Accepted]] = field(default_factory=dict)
+    """Per party, what it accepted (machines with ``transcript`` set)."""
     bytes_by_kind: Counter[str] = field(default_factory=Counter)
     messages_by_kind: Counter[str] = field(default_factory=Counter)
 
@@ -89,6 +91,8 @@ class FakeLink:
                 outcome.refused[sender] = o
             elif isinstance(o, Clipped):
                 outcome.clipped[sender] = o.points
+            elif isinstance(o, Accepted):
+                outcome.transcripts.setdefault(sender, []).append(o)
             else:
                 self._post(sender, o, outcome)
 

@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 from . import codec, masks, ring, sharing
 from .binding import NO_DIGEST, Binding
 from .errors import AuthError, CodecError, LocalProtocolError, MpccsasError, RemoteProtocolError
-from .events import Advice, Clipped, Output, Phase, Refused, Rejected, RoundFailed, Sealer
+from .events import Accepted, Advice, Clipped, Output, Phase, Refused, Rejected, RoundFailed, Sealer
 from .messages import (
     Abort,
     Aggregate,
@@ -100,6 +100,8 @@ class ParticipantMachine:
     def __init__(self, node_id: str, base_id: str, sealer: Sealer) -> None:
         self.node_id = node_id
         self.base_id = base_id
+        self.transcript = False
+        """When set, every accepted message also yields an :class:`Accepted` event."""
         self._sealer = sealer
         self._round: _Round | None = None
         self._last_round_id = -1
@@ -167,7 +169,7 @@ class ParticipantMachine:
         if a.zone != self._sealer.zone:
             raise self._error(f"announce is for zone {a.zone!r}", a)
         self._last_round_id = a.round_id
-        out: list[Output] = []
+        out: list[Output] = [Accepted(a.round_id, "announce", a.base)] if self.transcript else []
         if current is not None and current.phase in (Phase.SHARING, Phase.AWAITING_RESULT):
             out.append(RoundFailed(current.announce.round_id, "superseded by a newer round"))
         self._drop_buffer_below(a.round_id)
@@ -209,7 +211,8 @@ class ParticipantMachine:
             raise self._error(f"share is {vec.dtype}[{len(vec)}], round needs {a.dtype}[{a.grid_m}]", s)
         r.received[s.sender] = s.sealed
         r.vectors[s.sender] = vec.array()
-        return self._maybe_aggregate(r)
+        accepted = [Accepted(s.round_id, "share", s.sender, tuple(vec.array().tolist()))] if self.transcript else []
+        return [*accepted, *self._maybe_aggregate(r)]
 
     def _on_duplicate_share(self, s: Share, now: float) -> list[Output]:
         r = self._current()
@@ -225,13 +228,15 @@ class ParticipantMachine:
             raise self._error("result index outside the grid", res)
         r.phase = Phase.DONE
         r.ended_by = res
-        return self._advice(r, res)
+        accepted = [Accepted(res.round_id, "result", self.base_id, index=res.wire_indices)] if self.transcript else []
+        return [*accepted, *self._advice(r, res)]
 
     def _on_abort(self, ab: Abort, now: float) -> list[Output]:
         r = self._current()
         r.phase = Phase.ABORTED
         r.ended_by = ab
-        return [RoundFailed(ab.round_id, f"aborted by base: {ab.reason}")]
+        accepted = [Accepted(ab.round_id, "abort", self.base_id)] if self.transcript else []
+        return [*accepted, RoundFailed(ab.round_id, f"aborted by base: {ab.reason}")]
 
     def _on_repeat(self, msg: Message, now: float) -> list[Output]:
         """A result or abort after the round ended: only an exact repeat is harmless, and the

@@ -48,6 +48,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("out/fleet"), help="output folder (default out/fleet)")
     parser.add_argument("--timeout", type=float, default=None, help="give up after this many seconds")
     parser.add_argument("--log-level", default="WARNING", help="log level of the launcher and nodes")
+    parser.add_argument(
+        "--transcripts",
+        action="store_true",
+        help="the base station and every vehicle write what they accept to OUT/transcripts/<id>.jsonl",
+    )
 
 
 @dataclass
@@ -69,6 +74,8 @@ class Fleet:
     """Extra environment of every child (e.g. ``runtime.EXPRESS_ENV``), over this process's."""
     argvs: dict[str, list[str]] = field(default_factory=dict)
     advice_to: tuple[str, ...] = (OBSERVER_ID,)
+    transcripts: bool = False
+    """Whether the base station and the vehicles write transcripts under ``out/transcripts``."""
     """Whom the vehicles seal their advice to: the launcher's observer (and, in the demo, the bridge)."""
     restarts: dict[str, int] = field(default_factory=dict)
 
@@ -101,6 +108,9 @@ class Fleet:
         proc.wait_ready(READY_TIMEOUT_S)
         return proc
 
+    def _transcript(self, node_id: str) -> list[str]:
+        return ["--transcript", str(self.out / "transcripts" / f"{node_id}.jsonl")] if self.transcripts else []
+
     def start_services(self, min_members: int, extra_base_args: tuple[str, ...] = ()) -> None:
         dummy_key = self.provisioner.issue(DUMMY_ID, "dummy")
         base_key = self.provisioner.issue(BASE_ID, "base")
@@ -109,7 +119,8 @@ class Fleet:
         ).wait_ready(READY_TIMEOUT_S)
         self.started_counts["dummy"] += 1
         base_args = ["base", *self._common(base_key), "--config", str(self.config_path), "--dummy-id", DUMMY_ID,
-                     "--period", str(self.period_s), "--min-members", str(min_members), *extra_base_args]  # fmt: skip
+                     "--period", str(self.period_s), "--min-members", str(min_members), *extra_base_args,
+                     *self._transcript(BASE_ID)]  # fmt: skip
         self._spawn(BASE_ID, base_args).wait_ready(READY_TIMEOUT_S)
         self.started_counts["base"] += 1
 
@@ -134,6 +145,7 @@ class Fleet:
                 "--config",
                 str(self.config_path),
                 *(arg for recipient in self.advice_to for arg in ("--advice-to", recipient)),
+                *self._transcript(vehicle_id),
             ],
         )
         self.started_counts["vehicles"] += 1
@@ -255,7 +267,7 @@ def run(args: argparse.Namespace) -> int:
         zconfig.validate_endpoint(ep, field="--connect")
     vehicles = zone.vehicle_ids()
     timeout = args.timeout or (120.0 + args.rounds * (period + zone.round.timeout_s))
-    fleet = Fleet(zone, args.config, connect, args.out, period, args.log_level)
+    fleet = Fleet(zone, args.config, connect, args.out, period, args.log_level, transcripts=args.transcripts)
     t0 = time.monotonic()
     config = zconfig.build_config(zconfig.client_options(connect))
     lifecycle.install_signal_handlers()

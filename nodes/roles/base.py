@@ -17,12 +17,13 @@ from pathlib import Path
 from mpccsas import codec
 from mpccsas.basestation import BaseStationMachine
 from mpccsas.errors import ConfigError, MpccsasError
-from mpccsas.events import Decided, Output, RoundFailed
+from mpccsas.events import Accepted, Decided, Output, RoundFailed
 from mpccsas.graph import Digraph
 from mpccsas.messages import MESSAGE_TYPES, Announce, valid_id
 from nodes.net import lifecycle, topics, zconfig
 from nodes.net.keys import load
 from nodes.net.runtime import Item, NodeRuntime, run_loop
+from nodes.net.transcript import Transcript
 from nodes.net.zone_config import ZoneConfig
 from nodes.net.zone_config import load as load_zone
 from nodes.roles.topology import round_members_for
@@ -54,6 +55,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "snapshot the SUMO bridge publishes (lockstep with the simulation)",
     )
     parser.add_argument("--log-level", default="INFO", help="log level of this node (default INFO)")
+    parser.add_argument(
+        "--transcript",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="append every aggregate this base station accepts to FILE, a JSON object a line",
+    )
 
 
 @dataclass(slots=True)
@@ -94,6 +102,7 @@ class BaseNode:
     strikes: dict[str, int] = field(default_factory=dict)
     """Member -> aborts in a row it was named for (see :meth:`_blame`)."""
     excluded_until: dict[str, float] = field(default_factory=dict)
+    transcript: Transcript | None = None
     sat_out: int = 0
     """Member-rounds left out because the vehicles' policy would refuse them (no vehicle to
     share with, or too few members)."""
@@ -271,7 +280,10 @@ class BaseNode:
 
     def _emit(self, outputs: list[Output]) -> None:
         for o in outputs:
-            if isinstance(o, Decided):
+            if isinstance(o, Accepted):
+                if self.transcript is not None:
+                    self.transcript.write(o)
+            elif isinstance(o, Decided):
                 self.strikes.clear()  # "in a row": an ok round wipes the slate
                 self._report(
                     o.round_id, "ok", o.members, reason="", wire_index=o.wire_indices[0], ties=len(o.wire_indices)
@@ -338,6 +350,9 @@ def run(args: argparse.Namespace) -> int:
             )  # fmt: skip
             rt.subscribe(topics.aggregate(zone.zone), "aggregate")
             rt.subscribe(topics.graph(zone.zone), "graph")
+            if args.transcript is not None:
+                node.transcript = Transcript(args.transcript)
+                machine.transcript = True
             rt.on_admitted = node._admit
             rt.on_missing = node._uncertified
             rt.request_keys([args.dummy_id])

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from mpccsas.errors import ConfigError, MpccsasError
-from mpccsas.events import Advice, Clipped, Output, Refused, Rejected, RoundFailed
+from mpccsas.events import Accepted, Advice, Clipped, Output, Refused, Rejected, RoundFailed
 from mpccsas.messages import MESSAGE_TYPES, Abort, Announce, Message, Result, Share
 from mpccsas.policy import Policy
 from mpccsas.sharing import bytes_source
@@ -23,6 +23,7 @@ from mpccsas.vehicle import ParticipantMachine, VehicleMachine
 from nodes.net import lifecycle, reports, topics, zconfig
 from nodes.net.keys import load
 from nodes.net.runtime import Item, NodeRuntime, run_loop
+from nodes.net.transcript import Transcript
 from nodes.net.zone_config import load as load_zone
 from nodes.roles.models import resolve_model
 from nodes.roles.topology import graph_check
@@ -40,6 +41,13 @@ def add_common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--key", type=Path, required=True, help="this node's key file (from provisioning)")
     parser.add_argument("--base-id", default="base", help="id of the zone's base station (default base)")
     parser.add_argument("--log-level", default="INFO", help="log level of this node (default INFO)")
+    parser.add_argument(
+        "--transcript",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="append what this node accepts (decrypted shares, results) to FILE, a JSON object a line",
+    )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -72,6 +80,7 @@ class ParticipantNode:
         self.machine = machine
         self.base_id = base_id
         self.advice_to = advice_to
+        self.transcript: Transcript | None = None
         self.me = rt.keys.identity.node_id
         self.shares_put: dict[int, tuple[int, int]] = {}  # round -> (shares, bytes) we put
 
@@ -102,7 +111,10 @@ class ParticipantNode:
 
     def emit(self, outputs: list[Output], t_wall: float) -> None:
         for o in outputs:
-            if isinstance(o, Advice):
+            if isinstance(o, Accepted):
+                if self.transcript is not None:
+                    self.transcript.write(o)
+            elif isinstance(o, Advice):
                 count, size = self.shares_put.pop(o.round_id, (0, 0))
                 body = {"r": o.round_id, "speed": o.speed_kmh, "idx": o.grid_index, "t": t_wall,
                         "share_count": count, "share_bytes": size}  # fmt: skip
@@ -156,6 +168,9 @@ def serve(args: argparse.Namespace, role: str, make_machine: MachineFactory) -> 
             rt = NodeRuntime(session, args.zone, keys, log)
             advice_to = tuple(getattr(args, "advice_to", None) or ())
             node = ParticipantNode(rt, make_machine(rt, args), args.base_id, advice_to)
+            if args.transcript is not None:
+                node.transcript = Transcript(args.transcript)
+                node.machine.transcript = True
             rt.subscribe(topics.base_broadcasts(args.zone), "base", kind="announce")
             rt.subscribe(topics.share(args.zone, node.me), "share")
             rt.request_keys([args.base_id, *advice_to])
