@@ -324,6 +324,37 @@ class NodeRuntime:
             self.count("auth", f"{kind} from {claimed}: {exc}", item.payload)
         return None
 
+    def query(self, key: str, tag: str, kind: str) -> None:
+        """Ask the queryables on ``key`` in the background; replies (within ``kind``'s frame
+        limit) come back through :meth:`next_item` as items tagged ``tag``."""
+        inbox, cap = self.inbox, limits.FRAME_LIMITS[kind]
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            ok = reply.ok
+            if ok is not None and len(ok.payload) <= cap:
+                inbox.put_control(Item(tag, str(ok.key_expr), ok.payload.to_bytes(), time.time()))
+
+        try:
+            self.session.get(key, on_reply, timeout=CERT_FETCH_TIMEOUT_S, consolidation=zenoh.ConsolidationMode.NONE)
+        except zenoh.ZError as exc:
+            self.log.error("query on %s failed: %s", key, exc)
+
+    def serve_latest(self, key: str) -> Callable[[bytes], None]:
+        """Answer queries on ``key`` with the last bytes given to the returned setter (a late
+        joiner asks for what it missed; the reply runs on zenoh's thread, the loop may be busy)."""
+        latest: list[bytes] = []
+
+        def on_query(query: zenoh.Query) -> None:
+            if latest:
+                query.reply(query.key_expr, latest[-1])
+
+        self._held.append(self.session.declare_queryable(key, on_query))
+
+        def set_latest(data: bytes) -> None:
+            latest[:] = [data]
+
+        return set_latest
+
     def decode_advice(self, item: Item) -> tuple[str, dict[str, Any]] | None:
         """Open an advice frame sealed to us (nodes/net/reports.py) like :meth:`decode`."""
         try:

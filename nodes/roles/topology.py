@@ -4,8 +4,9 @@ vehicles, so a vehicle can recompute what an honest base station would announce.
 For the configured topologies (ring, complete, random-out seeded by the round id) the graph is
 a function of the member list and the round id alone, so each vehicle checks its own
 out-neighbours in an announce against it (:func:`graph_check`): a base station that edits the
-graph is refused. For the ``bridge`` topology the truth is the SUMO bridge's signed radio graph;
-vehicles do not check it yet (see README, threat model).
+graph is refused. For the ``bridge`` topology the truth is the SUMO bridge's signed radio graph
+of the announce's epoch (:class:`RadioTruth`): a vehicle shares only with cars the bridge says
+it can hear.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from mpccsas.policy import GraphCheck
 from nodes.net.zone_config import GraphConfig, PolicyConfig
 
 CONFIGURED = ("ring", "complete", "random-out")
+KEEP_EPOCHS = 64
 
 
 def build_graph(members: list[str], cfg: GraphConfig, round_hint: int, bridge: dict[str, list[str]] | None) -> Digraph:
@@ -71,3 +73,27 @@ def round_members_for(
     if len(current) < policy.min_members:
         return [], graph
     return current, graph
+
+
+class RadioTruth:
+    """The bridge's signed radio graphs of the last KEEP_EPOCHS epochs, as one vehicle sees them."""
+
+    def __init__(self, me: str) -> None:
+        self.me = me
+        self._out: dict[int, frozenset[str]] = {}
+
+    def add(self, epoch: int, out: dict[str, list[str]]) -> None:
+        self._out[epoch] = frozenset(out.get(self.me, ()))
+        while len(self._out) > KEEP_EPOCHS:
+            del self._out[min(self._out)]
+
+    def knows(self, epoch: int) -> bool:
+        return epoch in self._out
+
+    def check(self, a: Announce) -> str | None:
+        """``me``'s announced out-neighbours must be radio neighbours at the announce's epoch."""
+        heard = self._out.get(a.epoch)
+        if heard is None:
+            return "graph_unknown"
+        members = set(a.members)
+        return None if all(t in heard for t in a.out_of(self.me) if t in members) else "graph"

@@ -26,8 +26,10 @@ from nodes.net.runtime import Item, NodeRuntime, run_loop
 from nodes.net.transcript import Transcript
 from nodes.net.zone_config import load as load_zone
 from nodes.roles.models import resolve_model
-from nodes.roles.topology import graph_check
+from nodes.roles.topology import RadioTruth, graph_check
 
+GRAPH_WAIT_S = 0.5
+"""Longest an announce waits for the bridge's graph of its epoch (bridge topology)."""
 MAX_WAIT_S = 1.0
 """Longest the loop blocks without a message; a stop signal delivered to one of zenoh's
 threads is only acted on when the main thread wakes."""
@@ -83,8 +85,14 @@ class ParticipantNode:
         self.transcript: Transcript | None = None
         self.me = rt.keys.identity.node_id
         self.shares_put: dict[int, tuple[int, int]] = {}  # round -> (shares, bytes) we put
+        self.radio: RadioTruth | None = None
+        self._held: tuple[Announce, str, float, float] | None = None
+        """An announce waiting for the bridge graph of its epoch: (announce, sender, t_wall, until)."""
 
     def on_item(self, item: Item) -> None:
+        if item.tag == "graph":
+            self._on_graph(item)
+            return
         decoded = self.rt.decode(item)
         if decoded is None:
             return
@@ -99,7 +107,27 @@ class ParticipantNode:
             missing = self.rt.ensure_keys(peers)
             if missing:
                 self.rt.log.warning("round %d: no certificate for %s", message.round_id, missing[:5])
+            if self.radio is not None and not self.radio.knows(message.epoch):
+                # The bridge's graph of this epoch and the announce travel separately: wait a
+                # little for the graph (without it the policy refuses the round).
+                self._held = (message, sender, item.t_wall, time.monotonic() + GRAPH_WAIT_S)
+                self.rt.query(topics.graph(self.rt.zone), "graph", "graph")  # a late joiner missed it
+                return
         self.feed(message, sender, item.t_wall)
+
+    def _on_graph(self, item: Item) -> None:
+        decoded = self.rt.decode_report(item, "graph")
+        if decoded is None or self.radio is None:
+            return
+        sender, body = decoded
+        if self.rt.roles.get(sender) != "bridge":
+            self.rt.count("role", f"graph from {sender}, a {self.rt.roles.get(sender)} node")
+            return
+        self.radio.add(body["epoch"], body["out"])
+        held = self._held
+        if held is not None and self.radio.knows(held[0].epoch):
+            self._held = None
+            self.feed(held[0], held[1], held[2])
 
     def feed(self, message: Message, sender: str, t_wall: float) -> None:
         try:
@@ -149,12 +177,16 @@ class ParticipantNode:
 
     def on_tick(self) -> float:
         now = time.monotonic()
+        held = self._held
+        if held is not None and now >= held[3]:
+            self._held = None
+            self.feed(held[0], held[1], held[2])  # the policy refuses it: graph_unknown
         self.emit(self.machine.tick(now), time.time())
         deadline = self.machine.deadline()
         return MAX_WAIT_S if deadline is None else min(max(deadline - now, 0.0) + 1e-3, MAX_WAIT_S)
 
 
-def serve(args: argparse.Namespace, role: str, make_machine: MachineFactory) -> int:
+def serve(args: argparse.Namespace, role: str, make_machine: MachineFactory, radio: RadioTruth | None = None) -> int:
     """Run a participant node (vehicle or dummy) until SIGTERM/SIGINT."""
     log = lifecycle.setup_logging(args.log_level, node=role)
     lifecycle.install_signal_handlers()
@@ -173,6 +205,9 @@ def serve(args: argparse.Namespace, role: str, make_machine: MachineFactory) -> 
                 node.machine.transcript = True
             rt.subscribe(topics.base_broadcasts(args.zone), "base", kind="announce")
             rt.subscribe(topics.share(args.zone, node.me), "share")
+            if radio is not None:
+                node.radio = radio
+                rt.subscribe(topics.graph(args.zone), "graph")
             rt.request_keys([args.base_id, *advice_to])
             rt.serve_certificate()
             if role == "vehicle":
@@ -195,7 +230,12 @@ def run(args: argparse.Namespace) -> int:
         # Shares must come from a CSPRNG: os.urandom, not a seeded Generator.
         draw = bytes_source(os.urandom)
         me = rt.keys.identity.node_id
-        policy = Policy() if zone is None else zone.vehicle_policy(graph_check(zone.graph, me))
+        check = radio.check if radio is not None else (graph_check(zone.graph, me) if zone is not None else None)
+        policy = Policy() if zone is None else zone.vehicle_policy(check)
         return VehicleMachine(me, a.base_id, model, rt.keyring, draw, group_secret=rt.keys.group_secret, policy=policy)
 
-    return serve(args, "vehicle", make)
+    # The bridge topology's truth is the bridge's signed radio graph; the vehicle's id is its key's.
+    radio = (
+        RadioTruth(load(args.key).identity.node_id) if zone is not None and zone.graph.topology == "bridge" else None
+    )
+    return serve(args, "vehicle", make, radio)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,7 +27,7 @@ import numpy as np
 
 from mpccsas.errors import ConfigError
 from mpccsas.v2v import v2v_graph, zone_members
-from nodes.net import lifecycle, topics, zconfig
+from nodes.net import lifecycle, reports, topics, zconfig
 from nodes.net.keys import load
 from nodes.net.output import write_json
 from nodes.net.runtime import Item, NodeRuntime
@@ -94,6 +95,8 @@ class Bridge:
     advice: dict[str, tuple[int, float]] = field(default_factory=dict)  # car -> (round, km/h)
     reports: dict[int, dict[str, Any]] = field(default_factory=dict)  # epoch -> last report
     in_zone_before: set[str] = field(default_factory=set)
+    set_latest_graph: Callable[[bytes], None] | None = None
+    """Keeps the graph a vehicle that checks in mid-step can ask for (it missed the put)."""
 
     # ---------------------------------------------------------------- per step
     def observe(self, state: StepState, epoch: int) -> tuple[list[str], dict[str, tuple[str, ...]]]:
@@ -133,7 +136,10 @@ class Bridge:
                      "x": dict(zip(state.ids, state.x_m.tolist(), strict=True))}  # fmt: skip
         self.rt.publish_report(topics.positions(self.rt.zone), "positions", positions)
         body = {"epoch": epoch, "t": state.time_s, "members": zone, "out": {k: list(v) for k, v in graph.items()}}
-        self.rt.publish_report(topics.graph(self.rt.zone), "graph", body)
+        data = reports.pack(self.rt.keys.identity, "graph", self.rt.zone, body)
+        if self.set_latest_graph is not None:
+            self.set_latest_graph(data)  # before the put: whoever asks after seeing it gets it
+        self.rt.publish(topics.graph(self.rt.zone), data)
 
     def pump(self, timeout: float, *, until_first: bool = False) -> None:
         """Take reports and advice off the inbox for up to ``timeout`` s; with ``until_first``,
@@ -255,6 +261,7 @@ def _advised(args: argparse.Namespace, bridge: Bridge, steps: int, log: Any) -> 
         rt.subscribe(topics.report(rt.zone), "report")
         rt.subscribe(topics.advice(rt.zone, "*", keys.identity.node_id), "advice")
         rt.serve_certificate()  # the base and the launcher verify our graphs and positions
+        bridge.set_latest_graph = rt.serve_latest(topics.graph(rt.zone))
         rt.ensure_keys([args.base_id])
         lifecycle.ready("bridge", mode="realtime" if args.realtime else "lockstep", steps=steps, zone=rt.zone)
         dt = bridge.cfg.scenario.step_length_s

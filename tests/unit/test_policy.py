@@ -122,3 +122,16 @@ def test_advice_outside_the_safe_band_is_never_adopted() -> None:
     outcome = link.run_round(IDS, Digraph.ring(IDS))
     assert outcome.decided is not None and not outcome.advice
     assert {r.reason for r in outcome.refused.values()} == {"advice_band"}
+
+
+def test_in_the_bridge_topology_a_vehicle_shares_only_with_cars_the_bridge_says_it_hears() -> None:
+    from nodes.roles.topology import RadioTruth
+
+    radio = RadioTruth(IDS[0])
+    link, _ = build(HONEST)
+    (a,) = [m for m in link.base.start_round(IDS, Digraph.ring(IDS), 0.0, epoch=7) if isinstance(m, Announce)]
+    assert radio.check(a) == "graph_unknown"  # no signed graph of epoch 7 yet
+    radio.add(7, {IDS[0]: [IDS[2]]})  # the bridge: IDS[0] hears only IDS[2], not its ring successor
+    assert radio.check(a) == "graph"
+    radio.add(7, {IDS[0]: [IDS[1], IDS[2]]})
+    assert radio.check(a) is None
