@@ -308,8 +308,29 @@ class NodeRuntime:
 
     def decode_report(self, item: Item, kind: str) -> tuple[str, dict[str, Any]] | None:
         """Verify a signed report of ``kind`` (nodes/net/reports.py) like :meth:`decode`."""
+        return self._decode_body(
+            item, kind, reports.claimed_sender, lambda data: reports.unpack(data, kind, self.zone, self.directory)
+        )
+
+    def decode_advice(self, item: Item) -> tuple[str, dict[str, Any]] | None:
+        """Open an advice frame sealed to us (nodes/net/reports.py) like :meth:`decode`."""
+        me = self.keys.identity.node_id
+        return self._decode_body(
+            item, "advice", lambda data: reports.advice_sender(data, me),
+            lambda data: reports.open_advice(self.keyring, data),
+        )  # fmt: skip
+
+    def _decode_body(
+        self,
+        item: Item,
+        kind: str,
+        claimed_sender: Callable[[bytes], str],
+        open_frame: Callable[[bytes], tuple[str, dict[str, Any]]],
+    ) -> tuple[str, dict[str, Any]] | None:
+        """Who the frame claims to be from; park it if we lack that key; else open or verify it.
+        Rejections are counted by reason; nothing is raised."""
         try:
-            claimed = reports.claimed_sender(item.payload)
+            claimed = claimed_sender(item.payload)
         except CodecError as exc:
             self.count("malformed", f"{kind}: {exc}", item.payload)
             return None
@@ -317,7 +338,7 @@ class NodeRuntime:
             self._park(claimed, item)
             return None
         try:
-            return reports.unpack(item.payload, kind, self.zone, self.directory)
+            return open_frame(item.payload)
         except CodecError as exc:
             self.count("malformed", f"{kind} from {claimed}: {exc}", item.payload)
         except AuthError as exc:
@@ -354,24 +375,6 @@ class NodeRuntime:
             latest[:] = [data]
 
         return set_latest
-
-    def decode_advice(self, item: Item) -> tuple[str, dict[str, Any]] | None:
-        """Open an advice frame sealed to us (nodes/net/reports.py) like :meth:`decode`."""
-        try:
-            claimed = reports.advice_sender(item.payload, self.keys.identity.node_id)
-        except CodecError as exc:
-            self.count("malformed", f"advice: {exc}", item.payload)
-            return None
-        if claimed not in self.directory:
-            self._park(claimed, item)
-            return None
-        try:
-            return reports.open_advice(self.keyring, item.payload)
-        except CodecError as exc:
-            self.count("malformed", f"advice from {claimed}: {exc}", item.payload)
-        except AuthError as exc:
-            self.count("auth", f"advice from {claimed}: {exc}", item.payload)
-        return None
 
     def count(self, reason: str, detail: str = "", payload: bytes | None = None) -> None:
         """Count a rejection; log the first few of each reason, then one in LOG_EVERY (a flood

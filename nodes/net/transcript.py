@@ -8,12 +8,21 @@ party learnt, so an audit can replay an attack over it (tests/integration/test_t
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 from typing import IO
 
 from mpccsas.errors import ConfigError
 from mpccsas.events import Accepted
+
+
+def add_argument(parser: argparse.ArgumentParser, what: str) -> None:
+    """``--transcript FILE`` for a node that records ``what`` it accepts."""
+    parser.add_argument(
+        "--transcript", type=Path, default=None, metavar="FILE",
+        help=f"append {what} to FILE, a JSON object a line (see nodes/net/transcript.py)",
+    )  # fmt: skip
 
 
 class Transcript:

@@ -20,7 +20,7 @@ from mpccsas.errors import ConfigError, MpccsasError
 from mpccsas.events import Accepted, Decided, Output, RoundFailed
 from mpccsas.graph import Digraph
 from mpccsas.messages import MESSAGE_TYPES, Announce, valid_id
-from nodes.net import lifecycle, topics, zconfig
+from nodes.net import lifecycle, topics, transcript, zconfig
 from nodes.net.keys import load
 from nodes.net.runtime import Item, NodeRuntime, run_loop
 from nodes.net.transcript import Transcript
@@ -55,13 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "snapshot the SUMO bridge publishes (lockstep with the simulation)",
     )
     parser.add_argument("--log-level", default="INFO", help="log level of this node (default INFO)")
-    parser.add_argument(
-        "--transcript",
-        type=Path,
-        default=None,
-        metavar="FILE",
-        help="append every aggregate this base station accepts to FILE, a JSON object a line",
-    )
+    transcript.add_argument(parser, "every aggregate this base station accepts")
 
 
 @dataclass(slots=True)

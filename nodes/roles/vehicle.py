@@ -20,7 +20,7 @@ from mpccsas.messages import MESSAGE_TYPES, Abort, Announce, Message, Result, Sh
 from mpccsas.policy import Policy
 from mpccsas.sharing import bytes_source
 from mpccsas.vehicle import ParticipantMachine, VehicleMachine
-from nodes.net import lifecycle, reports, topics, zconfig
+from nodes.net import lifecycle, reports, topics, transcript, zconfig
 from nodes.net.keys import load
 from nodes.net.runtime import Item, NodeRuntime, run_loop
 from nodes.net.transcript import Transcript
@@ -43,13 +43,7 @@ def add_common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--key", type=Path, required=True, help="this node's key file (from provisioning)")
     parser.add_argument("--base-id", default="base", help="id of the zone's base station (default base)")
     parser.add_argument("--log-level", default="INFO", help="log level of this node (default INFO)")
-    parser.add_argument(
-        "--transcript",
-        type=Path,
-        default=None,
-        metavar="FILE",
-        help="append what this node accepts (decrypted shares, results) to FILE, a JSON object a line",
-    )
+    transcript.add_argument(parser, "what this node accepts (decrypted shares, results)")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
