@@ -3,7 +3,7 @@
 Layout. Every message travels as an **envelope**, a msgpack map with exactly these keys::
 
     {"v": int  protocol version (PROTOCOL_VERSION),
-     "k": str  message kind ("announce" | "share" | "aggregate" | "result" | "abort"),
+     "k": str  message kind ("announce" | "share" | "aggregate" | "result" | "abort" | "groupkey"),
      "f": str  the sender's node id (whose key signed or sealed it),
      "b": bin  the body: a msgpack map, below,
      "s": bin  Ed25519 signature over "b" (64 bytes), or empty for messages that have one
@@ -16,6 +16,7 @@ Bodies (all keys required, no others allowed)::
                lo:float hi:float m:int ar:str fb:int mask:str a:float b:float to:float ep:int
                cb:float
     share    : r:int from:str to:str sealed:bin
+    groupkey : r:int from:str to:str sealed:bin   (the 32-byte group key, sealed to "to")
     aggregate: r:int from:str to:str vec:VEC ad:bin(32)
     result   : r:int idx:[int] mem:[str] ad:bin(32)
     abort    : r:int why:str
@@ -51,6 +52,7 @@ from .messages import (
     Aggregate,
     Announce,
     Arithmetic,
+    GroupKey,
     Kind,
     MaskMode,
     Message,
@@ -90,6 +92,7 @@ BODY_KEYS: dict[Kind, frozenset[str]] = {
         {"r", "z", "base", "mem", "g", "dummy", "lo", "hi", "m", "ar", "fb", "mask", "a", "b", "to", "ep", "cb"}
     ),
     Kind.SHARE: frozenset({"r", "from", "to", "sealed"}),
+    Kind.GROUPKEY: frozenset({"r", "from", "to", "sealed"}),
     Kind.AGGREGATE: frozenset({"r", "from", "to", "vec", "ad"}),
     Kind.RESULT: frozenset({"r", "idx", "mem", "ad"}),
     Kind.ABORT: frozenset({"r", "why"}),
@@ -225,7 +228,7 @@ def encode_body(message: Message) -> bytes:
             "mask": message.mask.value, "a": float(message.affine_a), "b": float(message.affine_b),
             "to": float(message.timeout_s), "ep": message.epoch, "cb": float(message.cost_bound),
         }  # fmt: skip
-    elif isinstance(message, Share):
+    elif isinstance(message, (Share, GroupKey)):
         obj = {"r": message.round_id, "from": message.sender, "to": message.recipient, "sealed": message.sealed}
     elif isinstance(message, Aggregate):
         obj = {"r": message.round_id, "from": message.sender, "to": message.recipient,
@@ -272,9 +275,9 @@ def decode_body(kind: Kind, body: bytes) -> Message:
             timeout_s=_typed(m, "to", float, what), epoch=_typed(m, "ep", int, what),
             cost_bound=_typed(m, "cb", float, what),
         )  # fmt: skip
-    if kind is Kind.SHARE:
+    if kind in (Kind.SHARE, Kind.GROUPKEY):
         return _build(  # type: ignore[no-any-return]
-            Share, what, round_id=r, sender=_typed(m, "from", str, what),
+            Share if kind is Kind.SHARE else GroupKey, what, round_id=r, sender=_typed(m, "from", str, what),
             recipient=_typed(m, "to", str, what), sealed=_typed(m, "sealed", bytes, what),
         )  # fmt: skip
     if kind is Kind.AGGREGATE:

@@ -15,6 +15,8 @@ class Phase(StrEnum):
     """No round, or a round we are not a member of."""
     SHARING = "sharing"
     """Vehicle/dummy: shares sent, waiting for in-neighbours' shares."""
+    AWAITING_KEY = "awaiting-key"
+    """Vehicle: a group-masked round whose group key the member set's leader has not sent yet."""
     AWAITING_RESULT = "awaiting-result"
     """Vehicle/dummy: aggregate sent."""
     COLLECTING = "collecting"
@@ -78,7 +80,8 @@ class Clipped:
 class Accepted:
     """What a party received and accepted (decrypted, for a share): one transcript record.
 
-    ``values``: the vector (ring elements as unsigned ints, or reals) of a share or aggregate;
+    ``values``: the vector (ring elements as unsigned ints, or reals) of a share or aggregate,
+    or the bytes of a group key;
     ``index``: the wire positions of a result."""
 
     round_id: int
@@ -89,7 +92,7 @@ class Accepted:
 
     def to_json(self) -> dict[str, object]:
         record: dict[str, object] = {"round": self.round_id, "kind": self.kind, "sender": self.sender}
-        if self.kind in ("share", "aggregate"):
+        if self.kind in ("share", "aggregate", "groupkey"):
             record["values"] = list(self.values)
         if self.kind == "result":
             record["index"] = list(self.index)

@@ -19,7 +19,7 @@ from .basestation import BaseStationMachine
 from .errors import MpccsasError
 from .events import Accepted, Advice, Clipped, Decided, Output, Refused, Rejected, RoundFailed
 from .graph import Digraph
-from .messages import Abort, Aggregate, Announce, Message, Result, Share, kind_of
+from .messages import Abort, Aggregate, Announce, GroupKey, Message, Result, Share, kind_of
 from .vehicle import ParticipantMachine
 
 
@@ -68,7 +68,7 @@ class FakeLink:
         kind = kind_of(message).value
         if isinstance(message, (Announce, Result, Abort)):
             targets = list(self.participants)
-        elif isinstance(message, Share):
+        elif isinstance(message, (Share, GroupKey)):
             targets = [message.recipient]
         elif isinstance(message, Aggregate):
             targets = [self.base.base_id]

@@ -3,10 +3,11 @@
 - :class:`AffineMap` is the paper's g(x) = a x + b with a > 0 applied by every vehicle: the
   aggregate becomes a F + N b, whose arg-min is F's.
 - :func:`derive_mask` draws a, b and optionally a permutation of the M grid positions per round
-  from a group secret that the vehicles share and the base station does not. The derivation is a
-  keyed BLAKE2b PRF (stdlib), so every vehicle computes the same mask and nobody without the
-  secret can predict or invert it. With the permutation the base station picks the smallest
-  entry of a shuffled vector and never learns which speed it advised.
+  from a group key that the round's members share and the base station does not (the members'
+  leader draws it and seals it to them: vehicle.py). The derivation is a keyed BLAKE2b PRF
+  (stdlib), so every member computes the same mask and nobody without the key can predict or
+  invert it. With the permutation the base station picks the smallest entries of a shuffled
+  vector and never learns which speed they belong to.
 """
 
 from __future__ import annotations

@@ -43,6 +43,7 @@ class Kind(StrEnum):
     AGGREGATE = "aggregate"
     RESULT = "result"
     ABORT = "abort"
+    GROUPKEY = "groupkey"
 
 
 class Arithmetic(StrEnum):
@@ -56,7 +57,7 @@ class MaskMode(StrEnum):
     AFFINE = "affine"
     """The announce's public (a, b): the paper's g(x) = a x + b."""
     GROUP = "group"
-    """a, b derived per round from the vehicles' group secret."""
+    """a, b derived per round from the group key the round's members agree on."""
     GROUP_PERMUTED = "group-permuted"
     """As GROUP, plus a secret permutation of the grid positions."""
 
@@ -212,6 +213,24 @@ class Share:
 
 
 @dataclass(frozen=True, slots=True)
+class GroupKey:
+    """The round's group key, from the member set's leader (its smallest id) to one member,
+    sealed to it: the members agree on their masks without the base station."""
+
+    round_id: int
+    sender: str
+    recipient: str
+    sealed: bytes
+
+    def __post_init__(self) -> None:
+        _check_round(self.round_id)
+        _check_id("sender", self.sender)
+        _check_id("recipient", self.recipient)
+        if not isinstance(self.sealed, bytes) or not self.sealed:
+            raise ValueError("sealed payload must be non-empty bytes")
+
+
+@dataclass(frozen=True, slots=True)
 class Aggregate:
     round_id: int
     sender: str
@@ -264,8 +283,8 @@ class Abort:
             raise ValueError("reason must be a str of at most 256 chars")
 
 
-Message = Announce | Share | Aggregate | Result | Abort
-MESSAGE_TYPES = (Announce, Share, Aggregate, Result, Abort)
+Message = Announce | Share | Aggregate | Result | Abort | GroupKey
+MESSAGE_TYPES = (Announce, Share, Aggregate, Result, Abort, GroupKey)
 
 KIND_OF: dict[type, Kind] = {
     Announce: Kind.ANNOUNCE,
@@ -273,6 +292,7 @@ KIND_OF: dict[type, Kind] = {
     Aggregate: Kind.AGGREGATE,
     Result: Kind.RESULT,
     Abort: Kind.ABORT,
+    GroupKey: Kind.GROUPKEY,
 }
 
 

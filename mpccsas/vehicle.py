@@ -31,6 +31,7 @@ from .messages import (
     Announce,
     AnyVec,
     Arithmetic,
+    GroupKey,
     Kind,
     MaskMode,
     Message,
@@ -45,6 +46,7 @@ F64 = NDArray[np.float64]
 CostFn = Callable[[F64], F64]
 
 MAX_BUFFERED = 1024
+IN_PROGRESS = (Phase.AWAITING_KEY, Phase.SHARING, Phase.AWAITING_RESULT)
 MAX_ROUNDS_AHEAD = 2**20
 """How far past the last announced round an early share may be (ids come from the base
 station's clock in ms, so a restarted base jumps ahead by its downtime); before any announce,
@@ -52,18 +54,24 @@ any round. The buffer is bounded and every early share is opened first, so only 
 fill it."""
 
 
-def round_mask(announce: Announce, group_secret: bytes | None) -> masks.Mask:
-    """The mask a member applies in ``announce``'s round."""
+def round_mask(announce: Announce, group_key: bytes | None) -> masks.Mask:
+    """The mask a member applies in ``announce``'s round (``group_key``: the member set's key,
+    for the group masks)."""
     if announce.mask is MaskMode.AFFINE:
         return masks.Mask(masks.AffineMap(announce.affine_a, announce.affine_b))
-    if group_secret is None:
+    if group_key is None:
         raise LocalProtocolError(
-            "round uses a group mask but this node has no group secret",
+            "round uses a group mask but no group key is known",
             round_id=announce.round_id, sender=announce.base, phase=Phase.IDLE.value,
         )  # fmt: skip
     return masks.derive_mask(
-        group_secret, announce.round_id, announce.grid_m, permute=announce.mask is MaskMode.GROUP_PERMUTED
+        group_key, announce.round_id, announce.grid_m, permute=announce.mask is MaskMode.GROUP_PERMUTED
     )
+
+
+def leader(announce: Announce) -> str:
+    """Who draws the member set's group key: its smallest id (every member computes the same)."""
+    return min(announce.members)
 
 
 def mask_bound(announce: Announce) -> float:
@@ -92,6 +100,10 @@ class _Round:
     vectors: dict[str, AnyVec] = field(default_factory=dict)
     mask: masks.Mask | None = None
     ended_by: Message | None = None
+    values: F64 | None = None
+    """Our cost on the round's grid (clipped), kept while we wait for the group key."""
+    key_from: bytes | None = None
+    """The sealed group key we took this round (a repeat is harmless, another one is not)."""
 
 
 class ParticipantMachine:
@@ -105,7 +117,7 @@ class ParticipantMachine:
         self._sealer = sealer
         self._round: _Round | None = None
         self._last_round_id = -1
-        self._buffer: dict[tuple[int, str], Share] = {}
+        self._buffer: dict[tuple[int, str, str], Share | GroupKey] = {}
 
     # ------------------------------------------------------------ introspection
     @property
@@ -133,8 +145,8 @@ class ParticipantMachine:
         if rid <= self._last_round_id and (self._round is None or rid != self._round.announce.round_id):
             raise self._error("stale round", message, sender)
         if self._round is None or rid > self._round.announce.round_id:
-            if isinstance(message, Share):
-                return self._buffer_share(message)
+            if isinstance(message, (Share, GroupKey)):
+                return self._buffer_early(message)
             raise self._error(f"{kind_of(message).value} for a round not announced", message, sender)
         handler = _TABLE.get((self._round.phase, kind_of(message)))
         if handler is None:
@@ -144,13 +156,13 @@ class ParticipantMachine:
     def deadline(self) -> float | None:
         """When :meth:`tick` next has something to do (None: nothing pending)."""
         r = self._round
-        if r is not None and r.phase in (Phase.SHARING, Phase.AWAITING_RESULT):
+        if r is not None and r.phase in IN_PROGRESS:
             return r.deadline
         return None
 
     def tick(self, now: float) -> list[Output]:
         r = self._round
-        if r is not None and r.phase in (Phase.SHARING, Phase.AWAITING_RESULT) and now > r.deadline:
+        if r is not None and r.phase in IN_PROGRESS and now > r.deadline:
             r.phase = Phase.ABORTED
             return [RoundFailed(r.announce.round_id, "deadline passed")]
         return []
@@ -170,7 +182,7 @@ class ParticipantMachine:
             raise self._error(f"announce is for zone {a.zone!r}", a)
         self._last_round_id = a.round_id
         out: list[Output] = [Accepted(a.round_id, "announce", a.base)] if self.transcript else []
-        if current is not None and current.phase in (Phase.SHARING, Phase.AWAITING_RESULT):
+        if current is not None and current.phase in IN_PROGRESS:
             out.append(RoundFailed(current.announce.round_id, "superseded by a newer round"))
         self._drop_buffer_below(a.round_id)
         digest = codec.announce_digest(a)
@@ -213,6 +225,27 @@ class ParticipantMachine:
         r.vectors[s.sender] = vec.array()
         accepted = [Accepted(s.round_id, "share", s.sender, tuple(vec.array().tolist()))] if self.transcript else []
         return [*accepted, *self._maybe_aggregate(r)]
+
+    def _on_group_key(self, g: GroupKey, now: float) -> list[Output]:
+        r = self._current()
+        if r.key_from is not None:
+            if r.key_from == g.sealed:
+                return []  # a repeat
+            raise self._error("second, different group key this round", g)
+        if g.recipient != self.node_id or g.sender != leader(r.announce):
+            raise self._error("group key not from the member set's leader", g)
+        try:
+            key = self._sealer.unseal(self._share_binding(g, r.digest), g.sealed)
+        except AuthError as exc:
+            raise self._error(f"group key rejected: {exc}", g) from exc
+        if len(key) != masks.GROUP_SECRET_BYTES:
+            raise self._error("group key of the wrong length", g)
+        r.key_from = g.sealed
+        accepted = [Accepted(g.round_id, "groupkey", g.sender, tuple(key))] if self.transcript else []
+        return [*accepted, *self._take_key(r, key)]
+
+    def _take_key(self, r: _Round, key: bytes) -> list[Output]:
+        raise self._error("this node takes no group key")
 
     def _on_duplicate_share(self, s: Share, now: float) -> list[Output]:
         r = self._current()
@@ -264,18 +297,19 @@ class ParticipantMachine:
         assert self._round is not None
         return self._round
 
-    def _buffer_share(self, s: Share) -> list[Output]:
+    def _buffer_early(self, s: Share | GroupKey) -> list[Output]:
+        what = kind_of(s).value
         if self._last_round_id >= 0 and s.round_id > self._last_round_id + MAX_ROUNDS_AHEAD:
-            raise self._error("share for a round too far ahead", s)
+            raise self._error(f"{what} for a round too far ahead", s)
         if s.recipient != self.node_id:
-            raise self._error("share addressed to another node", s)
+            raise self._error(f"{what} addressed to another node", s)
         # Open it now: a forged share must not take the (round, sender) slot of the real one.
         # Its announce digest is checked when the round starts and it is handled for real.
         try:
             self._sealer.unseal(self._share_binding(s, NO_DIGEST), s.sealed, check_announce=False)
         except AuthError as exc:
-            raise self._error(f"early share rejected: {exc}", s) from exc
-        key = (s.round_id, s.sender)
+            raise self._error(f"early {what} rejected: {exc}", s) from exc
+        key = (s.round_id, s.sender, what)
         if key in self._buffer:
             if self._buffer[key] == s:
                 return []
@@ -285,8 +319,8 @@ class ParticipantMachine:
         self._buffer[key] = s
         return []
 
-    def _share_binding(self, s: Share, digest: bytes) -> Binding:
-        return Binding("share", self._sealer.zone, s.round_id, s.sender, self.node_id, digest)
+    def _share_binding(self, s: Share | GroupKey, digest: bytes) -> Binding:
+        return Binding(kind_of(s).value, self._sealer.zone, s.round_id, s.sender, self.node_id, digest)
 
     def _drop_buffer_below(self, round_id: int) -> None:
         for key in [k for k in self._buffer if k[0] < round_id]:
@@ -321,6 +355,12 @@ class ParticipantMachine:
 _Handler = Callable[[ParticipantMachine, Any, float], list[Output]]
 _TABLE: dict[tuple[Phase, Kind], _Handler] = {
     (Phase.SHARING, Kind.SHARE): ParticipantMachine._on_share,
+    (Phase.AWAITING_KEY, Kind.SHARE): ParticipantMachine._on_share,
+    (Phase.AWAITING_KEY, Kind.GROUPKEY): ParticipantMachine._on_group_key,
+    (Phase.SHARING, Kind.GROUPKEY): ParticipantMachine._on_group_key,
+    (Phase.AWAITING_RESULT, Kind.GROUPKEY): ParticipantMachine._on_group_key,
+    (Phase.DONE, Kind.GROUPKEY): ParticipantMachine._on_group_key,
+    (Phase.AWAITING_KEY, Kind.ABORT): ParticipantMachine._on_abort,
     (Phase.AWAITING_RESULT, Kind.SHARE): ParticipantMachine._on_duplicate_share,
     (Phase.DONE, Kind.SHARE): ParticipantMachine._on_duplicate_share,
     (Phase.AWAITING_RESULT, Kind.RESULT): ParticipantMachine._on_result,
@@ -338,7 +378,13 @@ class VehicleMachine(ParticipantMachine):
     """A member vehicle. ``cost`` maps grid speeds (km/h) to its private cost.
 
     ``draw`` supplies uniform ring elements (a CSPRNG in production); ``real_rng`` is only used
-    by the paper's real-valued splitting; ``group_secret`` enables the group masks.
+    by the paper's real-valued splitting.
+
+    Group masks: the members agree on the round's key without the base station. The member
+    set's leader (its smallest id) draws 32 fresh random bytes every round and seals them to
+    every other member, bound to the round's announce, which the others wait for before they
+    share. A key is never reused, so a vehicle that left cannot compute any later round's mask
+    (the cost: one sealed message per member and one hop per round).
     """
 
     def __init__(
@@ -349,14 +395,12 @@ class VehicleMachine(ParticipantMachine):
         sealer: Sealer,
         draw: sharing.RingRandom,
         *,
-        group_secret: bytes | None = None,
         real_rng: np.random.Generator | None = None,
         policy: Policy | None = None,
     ) -> None:
         super().__init__(node_id, base_id, sealer)
         self._cost = cost
         self._draw = draw
-        self._group_secret = group_secret
         self._real_rng = real_rng
         self._policy = policy
 
@@ -377,7 +421,31 @@ class VehicleMachine(ParticipantMachine):
             # would let a base station bisect on cost_bound and read f(s) point by point.
             values = np.clip(values, -a.cost_bound, a.cost_bound)
             out.append(Clipped(a.round_id, over))
-        r.mask = round_mask(a, self._group_secret)
+        r.values = values
+        if a.mask is MaskMode.AFFINE:
+            return [*out, *self._share(r, None)]
+        if leader(a) != self.node_id:
+            r.phase = Phase.AWAITING_KEY  # the leader's key is on its way (or buffered)
+            return out
+        key = b"".join(int(x).to_bytes(8, "little") for x in self._draw(4))
+        for member in a.members:
+            if member != self.node_id:
+                bound = Binding("groupkey", self._sealer.zone, a.round_id, self.node_id, member, r.digest)
+                out.append(GroupKey(a.round_id, self.node_id, member, self._sealer.seal(bound, key)))
+        return [*out, *self._share(r, key)]
+
+    def _take_key(self, r: _Round, key: bytes) -> list[Output]:
+        if r.phase is not Phase.AWAITING_KEY:
+            raise self._error("group key after this node already shared", None, leader(r.announce))
+        r.phase = Phase.SHARING
+        return [*self._share(r, key), *self._maybe_aggregate(r)]
+
+    def _share(self, r: _Round, key: bytes | None) -> list[Output]:
+        """Mask our cost, split it into deg+ + 1 shares, keep one, seal one to each out-neighbour."""
+        a = r.announce
+        assert r.values is not None
+        values = r.values
+        r.mask = round_mask(a, key)
         outs = a.out_of(self.node_id)
         k = len(outs) + 1
         shares: list[AnyVec]
@@ -391,6 +459,7 @@ class VehicleMachine(ParticipantMachine):
                                          sender=self.node_id, phase=r.phase.value)  # fmt: skip
             shares = sharing.split_real(masked, k, self._real_rng)
         r.kept = shares[0]
+        out: list[Output] = []
         for recipient, share in zip(outs, shares[1:], strict=True):
             bound = Binding("share", self._sealer.zone, a.round_id, self.node_id, recipient, r.digest)
             sealed = self._sealer.seal(bound, codec.encode_vector(Vector.of(share)))

@@ -2,11 +2,10 @@
 
 A key file is JSON, mode 0600, one per node::
 
-    {"id": str, "role": str, "seed": hex(32), "cert": hex, "ca": hex(32),
-     "group_secret": hex(32)   # vehicles only: the base station never holds it}
+    {"id": str, "role": str, "seed": hex(32), "cert": hex, "ca": hex(32)}
 
-The group secret lets vehicles derive per-round masks the base station cannot know; here it is
-distributed by the fleet operator at provisioning (see README, "Keys and trust").
+No group secret is provisioned: the members of each round agree on its mask key among
+themselves (mpccsas/vehicle.py). A ``group_secret`` field in an older key file is ignored.
 """
 
 from __future__ import annotations
@@ -20,7 +19,6 @@ from pathlib import Path
 from mpccsas import certs
 from mpccsas.auth import Identity
 from mpccsas.errors import ConfigError, MpccsasError
-from mpccsas.masks import GROUP_SECRET_BYTES
 
 
 @dataclass(frozen=True, slots=True)
@@ -29,7 +27,6 @@ class NodeKeys:
     role: str
     cert: bytes
     ca_public_key: bytes
-    group_secret: bytes | None
 
 
 def _write_private(path: Path, data: dict[str, str]) -> None:
@@ -41,12 +38,11 @@ def _write_private(path: Path, data: dict[str, str]) -> None:
 class Provisioner:
     """Issues key files under ``folder`` from a fresh CA (the CA's private key stays in memory)."""
 
-    def __init__(self, folder: Path, *, group_secret: bytes | None = None) -> None:
+    def __init__(self, folder: Path) -> None:
         self.folder = folder
         folder.mkdir(parents=True, exist_ok=True)
         os.chmod(folder, 0o700)
         self._ca = Identity("fleet-ca", Identity.generate("fleet-ca").signing_key)
-        self.group_secret = group_secret or secrets.token_bytes(GROUP_SECRET_BYTES)
 
     @property
     def ca_public_key(self) -> bytes:
@@ -62,8 +58,6 @@ class Provisioner:
             "cert": certs.issue(self._ca, node_id, role, ident.public_key).hex(),
             "ca": self._ca.public_key.hex(),
         }
-        if role == "vehicle":
-            record["group_secret"] = self.group_secret.hex()
         path = self.folder / f"{node_id}.key"
         _write_private(path, record)
         return path
@@ -77,7 +71,6 @@ def load(path: Path) -> NodeKeys:
         ident = Identity.from_seed(node_id, bytes.fromhex(obj["seed"]))
         cert = bytes.fromhex(obj["cert"])
         ca = bytes.fromhex(obj["ca"])
-        group = bytes.fromhex(obj["group_secret"]) if "group_secret" in obj else None
     except FileNotFoundError:
         raise ConfigError(f"--key: no key file at {path}") from None
     except (OSError, ValueError, KeyError, TypeError) as exc:
@@ -88,4 +81,4 @@ def load(path: Path) -> NodeKeys:
         raise ConfigError(f"--key: the certificate in {path} does not verify: {exc}") from exc
     if checked.node_id != node_id or checked.public_key != ident.public_key or checked.role != role:
         raise ConfigError(f"--key: the certificate in {path} does not match its key")
-    return NodeKeys(ident, role, cert, ca, group)
+    return NodeKeys(ident, role, cert, ca)

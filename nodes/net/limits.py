@@ -25,6 +25,7 @@ FRAME_LIMITS: dict[str, int] = {
     "result": 512 * _KIB,  # the member list
     "share": MAX_VECTOR_BYTES + 4 * _KIB,  # one sealed vector, its header and envelope
     "aggregate": MAX_VECTOR_BYTES + 4 * _KIB,
+    "groupkey": 4 * _KIB,  # 32 sealed bytes, a binding header and an envelope
     # signed reports (nodes/net/reports.py)
     "graph": 2 * _MIB,
     "positions": 2 * _MIB,

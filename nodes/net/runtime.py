@@ -31,7 +31,7 @@ import zenoh
 from mpccsas import certs, codec
 from mpccsas.auth import KeyDirectory, Keyring
 from mpccsas.errors import AuthError, CodecError, ConfigError, MpccsasError
-from mpccsas.messages import Abort, Aggregate, Announce, Message, Result, Share, valid_id
+from mpccsas.messages import Abort, Aggregate, Announce, GroupKey, Message, Result, Share, valid_id
 from nodes.net import lifecycle, limits, reports, topics
 from nodes.net.inbox import Counters, Inbox, Item
 from nodes.net.keys import NodeKeys
@@ -409,6 +409,8 @@ class NodeRuntime:
         data = self.keyring.pack(message)
         if isinstance(message, Share):
             self.publish(topics.share(self.zone, message.recipient), data)
+        elif isinstance(message, GroupKey):
+            self.publish(topics.groupkey(self.zone, message.recipient), data)
         elif isinstance(message, Aggregate):
             self.publish(topics.aggregate(self.zone), data)
         elif isinstance(message, Announce):

@@ -3,6 +3,7 @@
     mpccsas/<zone>/base/announce       base -> all       Announce (signed)
     mpccsas/<zone>/base/result         base -> all       Result | Abort (signed)
     mpccsas/<zone>/share/<recipient>   vehicle -> one    Share (vector sealed to the recipient)
+    mpccsas/<zone>/gkey/<recipient>    leader -> member  GroupKey (the round's group key, sealed)
     mpccsas/<zone>/aggregate           vehicle -> base   Aggregate (sealed to the base station)
     mpccsas/<zone>/member/<id>         liveliness token of a vehicle that opted in
     mpccsas/<zone>/cert/<id>           queryable: the node's CA-signed certificate
@@ -41,6 +42,10 @@ def base_broadcasts(zone: str) -> str:
 
 def share(zone: str, recipient: str) -> str:
     return f"{PREFIX}/{zone}/share/{recipient}"
+
+
+def groupkey(zone: str, recipient: str) -> str:
+    return f"{PREFIX}/{zone}/gkey/{recipient}"
 
 
 def aggregate(zone: str) -> str:

@@ -1,7 +1,8 @@
 """A party's transcript for audits: one JSON object per accepted frame, appended to a file.
 
-``{"round": int, "kind": "announce"|"share"|"aggregate"|"result"|"abort", "sender": str,
-"values": [...] (shares and aggregates: ring elements as unsigned ints), "index": [...] (results)}``
+``{"round": int, "kind": "announce"|"share"|"aggregate"|"result"|"abort"|"groupkey", "sender":
+str, "values": [...] (shares and aggregates: ring elements as unsigned ints; a group key: its
+32 bytes), "index": [...] (results)}``
 per line. A share's values are what the party decrypted: the transcript holds exactly what that
 party learnt, so an audit can replay an attack over it (tests/integration/test_transcripts.py).
 """

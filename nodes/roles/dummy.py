@@ -1,6 +1,6 @@
 """`mpccsas dummy`: the base station's dummy vehicle, out-neighbour of members with none.
 
-It holds no cost and no group secret; it sums the shares sealed to it and reports the sum.
+It holds no cost and no group key; it sums the shares sealed to it and reports the sum.
 """
 
 from __future__ import annotations

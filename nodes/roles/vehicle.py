@@ -16,10 +16,10 @@ from typing import Any
 
 from mpccsas.errors import ConfigError, MpccsasError
 from mpccsas.events import Accepted, Advice, Clipped, Output, Refused, Rejected, RoundFailed
-from mpccsas.messages import MESSAGE_TYPES, Abort, Announce, Message, Result, Share
+from mpccsas.messages import MESSAGE_TYPES, Abort, Announce, MaskMode, Message, Result, Share
 from mpccsas.policy import Policy
 from mpccsas.sharing import bytes_source
-from mpccsas.vehicle import ParticipantMachine, VehicleMachine
+from mpccsas.vehicle import ParticipantMachine, VehicleMachine, leader
 from nodes.net import lifecycle, reports, topics, transcript, zconfig
 from nodes.net.keys import load
 from nodes.net.runtime import Item, NodeRuntime, run_loop
@@ -98,6 +98,9 @@ class ParticipantNode:
             # Keys of everyone we exchange shares with, before the machine needs them (ids a
             # signed announce names: worth a short wait; a stranger's frames never are).
             peers = [*message.in_of(self.me), *dict(message.graph).get(self.me, ())]
+            if message.mask is not MaskMode.AFFINE and self.me in message.members:
+                # The group key: from the leader, or (as the leader) to every other member.
+                peers += list(message.members) if leader(message) == self.me else [leader(message)]
             missing = self.rt.ensure_keys(peers)
             if missing:
                 self.rt.log.warning("round %d: no certificate for %s", message.round_id, missing[:5])
@@ -199,6 +202,7 @@ def serve(args: argparse.Namespace, role: str, make_machine: MachineFactory, rad
                 node.machine.transcript = True
             rt.subscribe(topics.base_broadcasts(args.zone), "base", kind="announce")
             rt.subscribe(topics.share(args.zone, node.me), "share")
+            rt.subscribe(topics.groupkey(args.zone, node.me), "groupkey")
             if radio is not None:
                 node.radio = radio
                 rt.subscribe(topics.graph(args.zone), "graph")
@@ -226,7 +230,7 @@ def run(args: argparse.Namespace) -> int:
         me = rt.keys.identity.node_id
         check = radio.check if radio is not None else (graph_check(zone.graph, me) if zone is not None else None)
         policy = Policy() if zone is None else zone.vehicle_policy(check)
-        return VehicleMachine(me, a.base_id, model, rt.keyring, draw, group_secret=rt.keys.group_secret, policy=policy)
+        return VehicleMachine(me, a.base_id, model, rt.keyring, draw, policy=policy)
 
     # The bridge topology's truth is the bridge's signed radio graph; the vehicle's id is its key's.
     radio = (

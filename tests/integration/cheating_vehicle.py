@@ -32,13 +32,13 @@ from nodes.roles.models import resolve_model
 
 
 class Withholder(VehicleMachine):
-    def _start(self, r: _Round) -> list[Output]:
-        return [o for o in super()._start(r) if not isinstance(o, Share)]
+    def _share(self, r: _Round, key: bytes | None) -> list[Output]:
+        return [o for o in super()._share(r, key) if not isinstance(o, Share)]
 
 
 class Liar(VehicleMachine):
-    def _start(self, r: _Round) -> list[Output]:
-        out = super()._start(r)
+    def _share(self, r: _Round, key: bytes | None) -> list[Output]:
+        out = super()._share(r, key)
         assert r.mask is not None and r.kept is not None
         position = 0 if r.mask.permutation is None else int(np.flatnonzero(r.mask.permutation == 0)[0])
         kept = r.kept.copy()
@@ -56,8 +56,7 @@ def _cheat(argv: list[str]) -> int:
     cls = Withholder if args.mode == "withhold" else Liar
 
     def make(rt: NodeRuntime, a: argparse.Namespace) -> VehicleMachine:
-        return cls(rt.keys.identity.node_id, a.base_id, model, rt.keyring, bytes_source(os.urandom),
-                   group_secret=rt.keys.group_secret)  # fmt: skip
+        return cls(rt.keys.identity.node_id, a.base_id, model, rt.keyring, bytes_source(os.urandom))
 
     return vehicle.serve(args, "vehicle", make)
 

@@ -95,12 +95,13 @@ def test_a_lying_member_cannot_push_the_advice_out_of_the_safe_band(
     procs: ProcSet, router: Router, tmp_path: Path
 ) -> None:
     vehicles, watch = _fleet(procs, router, tmp_path, "liar")
-    reports = _reports(watch, 3, 90.0)
-    assert len([r for r in reports if r["status"] == "ok"]) >= 3
+    reports = _reports(watch, 6, 90.0)
+    assert len([r for r in reports if r["status"] == "ok"]) >= 6
     for vid, proc in vehicles.items():
         assert proc.stop() == 0, (vid, proc.stderr_tail())
         if vid == CHEATER:
             continue
         (stats,) = _events(proc, "stats")
         refused = stats["rejected"].get("policy_advice_band", 0)  # type: ignore[union-attr]
+        # Every ok round's advice was 5 km/h; the last results may still be in flight at the stop.
         assert refused >= 3, (vid, stats)

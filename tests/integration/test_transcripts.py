@@ -3,7 +3,8 @@
 A group-permuted fleet of case 1 through real processes writes what the base station and each
 vehicle accepted. The base station's transcript is exactly what it learnt: the aggregates. The
 old tie-break attack (``j = M-1 - (V mod K)/N`` at every wire position) run over it recovers no
-more of the permutation than chance (checked against the vehicles' group secret); a vehicle's
+more of the permutation than chance (checked against the round's group key, which a member's
+transcript holds: the members agreed on it among themselves); a vehicle's
 transcript holds the decrypted shares it got, which look nothing like a cost curve (uniform
 ring elements).
 """
@@ -18,7 +19,6 @@ import numpy as np
 import pytest
 
 from mpccsas import masks
-from nodes.net import keys as keyfiles
 from tests.integration.conftest import Router
 from tests.integration.procs import ProcSet, python_argv
 
@@ -59,8 +59,9 @@ def test_transcripts_hold_what_each_party_learnt_and_the_tie_break_attack_fails(
     assert shares and abs(np.mean(np.asarray(shares, dtype=np.float64)) / 2.0**63 - 1.0) < 0.2
     # The tie-break attack over the base station's transcript: no round's order comes back.
     n, k = 6, np.uint64(6 * M)
-    secret = keyfiles.load(out / "keys" / "R004-1.key").group_secret
-    assert secret is not None
+    # The truth: each round's group key, which R005-1 received from the leader R004-1 (its transcript).
+    r005 = [json.loads(line) for line in (folder / "R005-1.jsonl").read_text().splitlines()]
+    keys_by_round = {r["round"]: bytes(r["values"]) for r in r005 if r["kind"] == "groupkey"}
     complete = [rid for rid, vecs in by_round.items() if len(vecs) == n and rid in results]
     assert complete
     for rid in complete:
@@ -68,7 +69,6 @@ def test_transcripts_hold_what_each_party_learnt_and_the_tie_break_attack_fails(
         for vec in by_round[rid]:
             total += np.asarray(vec, dtype=np.uint64)
         guess = (M - 1) - ((total % k) // np.uint64(n)).astype(np.int64)
-        # The truth, from a vehicle's group secret (the base station has none).
-        truth = masks.derive_mask(secret, rid, M, permute=True).permutation
+        truth = masks.derive_mask(keys_by_round[rid], rid, M, permute=True).permutation
         assert truth is not None
         assert int(np.sum(guess == truth)) <= 5, (rid, int(np.sum(guess == truth)))

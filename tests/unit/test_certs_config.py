@@ -40,9 +40,9 @@ def test_key_files_are_private_and_load(tmp_path: Path) -> None:
     path = prov.issue("R011-2", "vehicle")
     assert os.stat(path).st_mode & 0o077 == 0
     loaded = keys.load(path)
-    assert loaded.identity.node_id == "R011-2" and loaded.group_secret == prov.group_secret
-    base = keys.load(prov.issue("base", "base"))
-    assert base.group_secret is None  # the base station never holds the vehicles' group secret
+    assert loaded.identity.node_id == "R011-2" and loaded.role == "vehicle"
+    # No group secret is provisioned to anyone (the members agree on each round's key).
+    assert "group_secret" not in json.loads(path.read_text())
     tampered = json.loads(path.read_text())
     tampered["seed"] = "00" * 32
     bad = tmp_path / "bad.key"

@@ -35,7 +35,7 @@ def build(params: RoundParams, policy: Policy = POLICY, fleet=FLEET):  # type: i
     rng = np.random.default_rng(3)
     ids = [v for v, _ in fleet]
     krs = make_keyrings([*ids, "base", "dummy"], rng)
-    parts = {v: VehicleMachine(v, "base", m, krs[v], numpy_source(rng), group_secret=SECRET, policy=policy)
+    parts = {v: VehicleMachine(v, "base", m, krs[v], numpy_source(rng), policy=policy)
              for v, m in fleet}  # fmt: skip
     parts["dummy"] = DummyMachine("dummy", "base", krs["dummy"])  # type: ignore[assignment]
     base = BaseStationMachine("base", params, dummy_id="dummy")

@@ -12,12 +12,12 @@ from mpccsas import codec
 from mpccsas.basestation import BaseStationMachine, RoundParams
 from mpccsas.binding import NO_DIGEST, Binding
 from mpccsas.emissions import TABLE_I, CallableCost
-from mpccsas.errors import LocalProtocolError, MpccsasError, RemoteProtocolError
+from mpccsas.errors import MpccsasError, RemoteProtocolError
 from mpccsas.events import Advice, Phase, RoundFailed
 from mpccsas.fakelink import FakeLink, make_keyrings
 from mpccsas.graph import Digraph
 from mpccsas.grid import SpeedGrid
-from mpccsas.messages import Abort, Aggregate, Announce, Arithmetic, MaskMode, Result, Share, Vector
+from mpccsas.messages import Abort, Aggregate, Announce, Arithmetic, GroupKey, MaskMode, Result, Share, Vector
 from mpccsas.optimum import grid_optimum
 from mpccsas.sharing import numpy_source
 from mpccsas.vehicle import DummyMachine, VehicleMachine
@@ -25,11 +25,11 @@ from mpccsas.vehicle import DummyMachine, VehicleMachine
 SECRET = bytes(range(32))
 
 
-def build(fleet, params, seed=0, dummy=True, shuffle=True, group_secret=SECRET):  # type: ignore[no-untyped-def]
+def build(fleet, params, seed=0, dummy=True, shuffle=True):  # type: ignore[no-untyped-def]
     rng = np.random.default_rng(seed)
     ids = [v for v, _ in fleet]
     krs = make_keyrings([*ids, "base", "dummy"], rng)
-    parts = {v: VehicleMachine(v, "base", m, krs[v], numpy_source(rng), group_secret=group_secret, real_rng=rng)
+    parts = {v: VehicleMachine(v, "base", m, krs[v], numpy_source(rng), real_rng=rng)
              for v, m in fleet}  # fmt: skip
     if dummy:
         parts["dummy"] = DummyMachine("dummy", "base", krs["dummy"])  # type: ignore[assignment]
@@ -97,16 +97,37 @@ def test_group_permuted_mask_hides_the_curve_from_the_base() -> None:
     assert curve is not None and abs(np.corrcoef(curve, truth)[0, 1]) < 0.9
 
 
-def test_group_mask_without_secret_fails_locally() -> None:
-    fleet = [(f"{t}-1", TABLE_I[t]) for t in list(TABLE_I)[:2]]
+def test_members_agree_on_a_fresh_group_key_every_round_without_the_base() -> None:
+    """The leader (smallest id) seals a fresh key to every other member each round; all members
+    mask with it, the base station cannot open it, and no two rounds share a key."""
+    fleet = [(f"{t}-1", TABLE_I[t]) for t in TABLE_I]
     ids = [v for v, _ in fleet]
-    link, base, _ = build(fleet, RoundParams(mask=MaskMode.GROUP), group_secret=None, dummy=False)
-    outcome = link.run_round(ids, Digraph.ring(ids))
-    assert not outcome.advice and outcome.decided is None
-    assert any("group secret" in r.reason for r in outcome.rejected)
-    lone = VehicleMachine(ids[0], "base", TABLE_I["R004"], link.keyrings[ids[0]], numpy_source(np.random.default_rng()))
-    with pytest.raises(LocalProtocolError, match="group secret"):
-        lone.handle(_announce_for(base, ids), 0.0, "base")
+    link, _, parts = build(fleet, RoundParams(mask=MaskMode.GROUP_PERMUTED), dummy=False)
+    seen = []
+    for _ in range(2):
+        outcome = link.run_round(ids, Digraph.ring(ids))
+        assert outcome.decided is not None and len(outcome.advice) == len(ids)
+        assert outcome.messages_by_kind["groupkey"] == len(ids) - 1
+        perms = {tuple(parts[v]._round.mask.permutation) for v in ids}  # type: ignore[union-attr]
+        assert len(perms) == 1  # every member masked alike
+        seen.append(perms.pop())
+    assert seen[0] != seen[1]
+
+
+def test_a_group_key_from_anyone_but_the_leader_is_refused() -> None:
+    fleet = [(f"{t}-1", TABLE_I[t]) for t in list(TABLE_I)[:3]]
+    ids = sorted(v for v, _ in fleet)
+    link, base, parts = build(fleet, RoundParams(mask=MaskMode.GROUP), dummy=False)
+    a = _announce_for(base, ids)
+    victim, impostor = ids[2], ids[1]  # ids[0] is the leader
+    parts[victim].handle(a, 0.0, "base")
+    assert parts[victim].phase is Phase.AWAITING_KEY
+    bound = Binding("groupkey", a.zone, a.round_id, impostor, victim, codec.announce_digest(a))
+    forged = GroupKey(a.round_id, impostor, victim, link.keyrings[impostor].seal(bound, bytes(32)))
+    with pytest.raises(RemoteProtocolError, match="leader"):
+        parts[victim].handle(forged, 0.0, impostor)
+    with pytest.raises(MpccsasError):
+        link.keyrings["base"].unseal(bound, forged.sealed)  # sealed to the victim, not the base
 
 
 def test_member_left_aborts_and_rerun_without_it_is_correct() -> None:
