@@ -169,6 +169,7 @@ def run(args: argparse.Namespace) -> int:
         advised=advised, views=views, car_type=car_type, cost_models=cost_models, fleet=fleet,
         wall_s=time.monotonic() - t0,
     )  # fmt: skip
+    report["events"] = fleet.events
     write_json(out / "report.json", report)
     plots = draw_plots(report, baseline, advised, out)
     _print_summary(report, out, plots)
@@ -181,6 +182,7 @@ def _drive(rt: NodeRuntime, observer: Observer, launcher: Launcher, bridge: Proc
                   TimeElapsedColumn(), console=console) as progress:  # fmt: skip
         task = progress.add_task("closed loop", total=steps, info="")
         while bridge.returncode is None:
+            launcher.fleet.watch()  # a vehicle process that dies is an event, not the demo's end
             item = rt.next_item(0.1)
             if item is None:
                 continue

@@ -21,7 +21,7 @@ from typing import Any
 from mpccsas.emissions import CostModel
 from mpccsas.errors import ConfigError
 from mpccsas.optimum import grid_optimum
-from nodes.launch.procs import Proc, spawn
+from nodes.launch.procs import Proc, ProcError, spawn
 from nodes.net import keys as keyfiles
 from nodes.net import lifecycle, zconfig
 from nodes.net.lifecycle import EVENT_PREFIX
@@ -48,6 +48,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("out/fleet"), help="output folder (default out/fleet)")
     parser.add_argument("--timeout", type=float, default=None, help="give up after this many seconds")
     parser.add_argument("--log-level", default="WARNING", help="log level of the launcher and nodes")
+    parser.add_argument(
+        "--restart-dead",
+        action="store_true",
+        help="start again any node that dies (each death and restart is an event in fleet.json)",
+    )
     parser.add_argument(
         "--transcripts",
         action="store_true",
@@ -76,6 +81,13 @@ class Fleet:
     advice_to: tuple[str, ...] = (OBSERVER_ID,)
     transcripts: bool = False
     """Whether the base station and the vehicles write transcripts under ``out/transcripts``."""
+    restart_dead: bool = False
+    """Start again any node that dies (at any moment, before its READY line included)."""
+    events: list[dict[str, Any]] = field(default_factory=list)
+    """``{t, node, what}`` for every node that died or was restarted (fleet.json ``events``)."""
+    _expected_exit: set[str] = field(default_factory=set)
+    _reported: set[int] = field(default_factory=set)
+    _t0: float = field(default_factory=time.monotonic)
     """Whom the vehicles seal their advice to: the launcher's observer (and, in the demo, the bridge)."""
     restarts: dict[str, int] = field(default_factory=dict)
 
@@ -103,10 +115,32 @@ class Fleet:
         arguments (its log: ``<name>-restart<k>.log``); returns once the new one is ready."""
         self.procs[name].kill()
         self.procs[name].wait(10.0)
-        self.restarts[name] = self.restarts.get(name, 0) + 1
-        proc = self._spawn(name, self.argvs[name], log=f"{name}-restart{self.restarts[name]}")
+        self._reported.add(self.procs[name].pid)
+        proc = self._respawn(name)
         proc.wait_ready(READY_TIMEOUT_S)
         return proc
+
+    def _respawn(self, name: str) -> Proc:
+        self.restarts[name] = self.restarts.get(name, 0) + 1
+        return self._spawn(name, self.argvs[name], log=f"{name}-restart{self.restarts[name]}")
+
+    def event(self, node: str, what: str) -> None:
+        record = {"t": round(time.monotonic() - self._t0, 3), "node": node, "what": what}
+        self.events.append(record)
+        console.print(f"[yellow]{node}: {what}[/yellow]")
+
+    def watch(self) -> None:
+        """Record every node that died since the last call (and restart it with
+        ``restart_dead``); never raises for a dead child."""
+        for name, proc in list(self.procs.items()):
+            code = proc.returncode
+            if code is None or name in self._expected_exit or proc.pid in self._reported:
+                continue
+            self._reported.add(proc.pid)
+            self.event(name, f"exited with code {code}")
+            if self.restart_dead:
+                self._respawn(name)
+                self.event(name, "restarted")
 
     def _transcript(self, node_id: str) -> list[str]:
         return ["--transcript", str(self.out / "transcripts" / f"{node_id}.jsonl")] if self.transcripts else []
@@ -154,16 +188,23 @@ class Fleet:
         return proc
 
     def start_vehicles(self, vehicles: list[tuple[str, str]]) -> None:
-        # Start all at once (they boot in parallel), then wait for each ready line.
+        """Start all at once (they boot in parallel), then wait for each ready line. A vehicle
+        that dies first is an event (and restarted with ``restart_dead``), not an error."""
         procs = [self.add_vehicle(v, m, wait=False) for v, m in vehicles]
         with console.status(f"starting {len(procs)} vehicle processes") as status:
             for i, proc in enumerate(procs, 1):
-                proc.wait_ready(READY_TIMEOUT_S)
+                try:
+                    proc.wait_ready(READY_TIMEOUT_S)
+                except ProcError:
+                    if proc.returncode is None:
+                        raise  # alive but silent: a real failure to start
+                    self.watch()
                 status.update(f"vehicle processes ready: {i}/{len(procs)}")
 
     def retire_vehicle(self, vehicle_id: str) -> None:
         """Check a vehicle out: SIGTERM its process (a clean exit withdraws its token) without
         waiting; :meth:`stop` reaps it."""
+        self._expected_exit.add(vehicle_id)
         self.procs[vehicle_id].terminate()
         self.checked_out += 1
 
@@ -174,6 +215,7 @@ class Fleet:
 
     def stop(self) -> None:
         """Stop every process this fleet started (SIGTERM, then SIGKILL). Safe to call twice."""
+        self._expected_exit.update(self.procs)
         for name, proc in list(self.procs.items()):
             if name not in (BASE_ID, DUMMY_ID):
                 proc.stop(timeout=5.0)
@@ -230,13 +272,21 @@ class Fleet:
 def collect(
     fleet: Fleet, observer: Observer, rounds: int, timeout: float, progress: bool = True
 ) -> list[dict[str, Any]]:
-    """Observe until ``rounds`` ok rounds are complete; returns the records, in round order."""
+    """Observe until ``rounds`` ok rounds are complete; returns the records, in round order.
+
+    Raises:
+        RoundsTimeout: (carrying the records so far) if they are not complete within ``timeout``.
+    """
     done: dict[int, dict[str, Any]] = {}
     deadline = time.monotonic() + timeout
     with console.status("waiting for rounds") as status:
         while sum(1 for r in done.values() if r["status"] == "ok") < rounds:
             if time.monotonic() > deadline:
-                raise TimeoutError(f"only {len(done)} rounds finished within {timeout:.0f} s")
+                raise RoundsTimeout(
+                    f"only {sum(1 for r in done.values() if r['status'] == 'ok')} of {rounds} ok rounds within "
+                    f"{timeout:.0f} s", [done[r] for r in sorted(done)],
+                )  # fmt: skip
+            fleet.watch()
             observer.poll(0.05)
             now = time.monotonic()
             for rid, view in sorted(observer.rounds.items()):
@@ -250,6 +300,14 @@ def collect(
     ok_ids = sorted(r for r, rec in done.items() if rec["status"] == "ok")[:rounds]
     last = ok_ids[-1]
     return [done[r] for r in sorted(done) if r <= last]
+
+
+class RoundsTimeout(TimeoutError):
+    """Not enough ok rounds in time; ``records`` holds the rounds that did finish."""
+
+    def __init__(self, message: str, records: list[dict[str, Any]]) -> None:
+        super().__init__(message)
+        self.records = records
 
 
 def run(args: argparse.Namespace) -> int:
@@ -267,7 +325,11 @@ def run(args: argparse.Namespace) -> int:
         zconfig.validate_endpoint(ep, field="--connect")
     vehicles = zone.vehicle_ids()
     timeout = args.timeout or (120.0 + args.rounds * (period + zone.round.timeout_s))
-    fleet = Fleet(zone, args.config, connect, args.out, period, args.log_level, transcripts=args.transcripts)
+    fleet = Fleet(zone, args.config, connect, args.out, period, args.log_level, transcripts=args.transcripts,
+                  restart_dead=args.restart_dead)  # fmt: skip
+    failure = ""
+    records: list[dict[str, Any]] = []
+    alive: dict[str, bool] = {}
     t0 = time.monotonic()
     config = zconfig.build_config(zconfig.client_options(connect))
     lifecycle.install_signal_handlers()
@@ -275,9 +337,16 @@ def run(args: argparse.Namespace) -> int:
         with lifecycle.open_session(config) as session:
             rt = NodeRuntime(session, zone.zone, fleet.observer_keys(), log)
             observer = Observer(rt, BASE_ID)
-            fleet.start_services(min_members=len(vehicles))
-            fleet.start_vehicles(vehicles)
-            records = collect(fleet, observer, args.rounds, timeout)
+            try:
+                fleet.start_services(min_members=len(vehicles))
+                fleet.start_vehicles(vehicles)
+                records = collect(fleet, observer, args.rounds, timeout)
+            except RoundsTimeout as exc:
+                failure, records = str(exc), exc.records
+            except ProcError as exc:
+                # The base station or the dummy did not come up: nothing to run rounds with.
+                failure = str(exc).splitlines()[0]
+                fleet.watch()
             alive = fleet.alive()
             fleet.stop()
     except lifecycle.Terminated:
@@ -295,8 +364,12 @@ def run(args: argparse.Namespace) -> int:
         "processes": dict(fleet.started_counts), "rounds": records,
         "observer_rejected": dict(observer.rejected), "wall_s": time.monotonic() - t0,
         "rejected": dict(sorted(rejected.items())), "rejected_by_node": by_node, "alive_at_end": alive,
+        "events": fleet.events, "restarts": dict(fleet.restarts), "error": failure or None,
     }  # fmt: skip
     write_json(args.out / "fleet.json", result)
+    if failure:
+        console.print(f"[red]fleet: {failure}[/red]; wrote {args.out / 'fleet.json'}")
+        return 1
     ok = [r for r in records if r["status"] == "ok"]
     lat = sorted(r["latency_ms"] for r in ok)
     wrong = [r for r in ok if r["advised_speed_kmh"] is None or r["oracle_speed_kmh"] is None

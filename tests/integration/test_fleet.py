@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import re
 import signal
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -407,3 +408,30 @@ def test_fleet_cli_fails_fast_when_the_router_is_unreachable(procs: ProcSet, run
     assert f"mpccsas fleet: cannot open the zenoh session: Unable to connect to any of [Single({endpoint})]" in err
     assert "Traceback" not in err, err
     assert harness.live_pids_mentioning(str(out)) == []  # it started nothing
+
+
+@pytest.mark.timeout(150)
+def test_a_vehicle_killed_while_the_fleet_starts_is_an_event_and_restarted(
+    procs: ProcSet, run: FleetRun, router: Router
+) -> None:
+    """SIGKILL a vehicle as soon as its process exists (most likely before its READY line):
+    ``mpccsas fleet --restart-dead`` records it in fleet.json ``events``, starts it again, and
+    the rounds complete with all six; no traceback."""
+    out = run.out
+    cli = procs.spawn(cli_argv("fleet", "--config", str(CASE1), "--connect", router.endpoint, "--rounds", "5",
+                               "--period", "0.1", "--out", str(out), "--restart-dead"), "fleet-cli")  # fmt: skip
+    victim_key = str(out / "keys" / f"{KILLED}.key")
+    deadline = time.monotonic() + 60.0
+    while not (pids := harness.live_pids_mentioning(victim_key)):
+        assert time.monotonic() < deadline and cli.returncode is None, cli.stderr_tail()
+        time.sleep(0.01)  # watching /proc for the child to exist: there is nothing to wait on
+    harness.kill_pids(pids)
+    assert cli.wait(120.0) == 0, cli.stderr_tail()
+    assert "Traceback" not in cli.stderr_tail(200)
+    report = json.loads((out / "fleet.json").read_text())
+    mine = [e for e in report["events"] if e["node"] == KILLED]
+    assert [e["what"] for e in mine][:2] == ["exited with code -9", "restarted"], report["events"]
+    assert report["restarts"] == {KILLED: 1}
+    ok = [r for r in report["rounds"] if r["status"] == "ok"]
+    assert len(ok) >= 5 and all(r["members"] == CASE1_IDS for r in ok)
+    assert all(close(r["advised_speed_kmh"], r["oracle_speed_kmh"]) for r in ok)
