@@ -135,27 +135,25 @@ class Keyring:
         ``expected`` (the digest too unless ``check_announce`` is False). Raises AuthError."""
         if expected.recipient != self.identity.node_id:
             raise AuthError("we open only what is sealed to us")
-        try:
-            plain = self._box(expected.sender).decrypt(sealed)
-        except (nacl.exceptions.CryptoError, ValueError, TypeError) as exc:
-            raise AuthError(f"{expected.kind} from {expected.sender!r} does not open") from exc
-        got, rest = binding.split(plain)
-        wrong = binding.mismatch(got, expected, check_announce=check_announce)
-        if wrong is not None:
-            raise AuthError(f"{expected.kind} from {expected.sender!r} is bound to another {wrong}")
-        return rest
+        return self._open(expected.kind, expected.sender, sealed, expected, check_announce)[1]
 
     def open_from(self, kind: str, sender: str, sealed: bytes) -> tuple[Binding, bytes]:
-        """Open a payload ``sender`` sealed to us whose round we learn only from it (advice):
-        (its binding, the rest). The kind, zone, sender and recipient must be as expected; the
-        caller checks the round against the body. Raises AuthError."""
+        """Open a payload ``sender`` sealed to us whose round we learn only from it (advice,
+        aggregates): (its binding, the rest). The kind, zone, sender and recipient must be as
+        expected; the caller checks the round against the body. Raises AuthError."""
+        return self._open(kind, sender, sealed, None, True)
+
+    def _open(
+        self, kind: str, sender: str, sealed: bytes, expected: Binding | None, check_announce: bool
+    ) -> tuple[Binding, bytes]:
         try:
             plain = self._box(sender).decrypt(sealed)
         except (nacl.exceptions.CryptoError, ValueError, TypeError) as exc:
             raise AuthError(f"{kind} from {sender!r} does not open") from exc
         got, rest = binding.split(plain)
-        want = Binding(kind, self.zone, got.round_id, sender, self.identity.node_id, got.announce)
-        wrong = binding.mismatch(got, want)
+        if expected is None:  # any round and announce: the caller checks them against the body
+            expected = Binding(kind, self.zone, got.round_id, sender, self.identity.node_id, got.announce)
+        wrong = binding.mismatch(got, expected, check_announce=check_announce)
         if wrong is not None:
             raise AuthError(f"{kind} from {sender!r} is bound to another {wrong}")
         return got, rest
@@ -198,7 +196,10 @@ class Keyring:
         this zone and the round and digest its body carries, and the envelope's sender is the
         sender the body names.
         """
-        env = codec.decode_envelope(data)
+        return self.open_envelope(codec.decode_envelope(data))
+
+    def open_envelope(self, env: codec.Envelope) -> tuple[str, Message]:
+        """:meth:`unpack` for an envelope already decoded (a shell that looked at its sender)."""
         self.directory.get(env.sender)
         body = env.body
         bound: Binding | None = None
@@ -206,7 +207,7 @@ class Keyring:
             if env.signature:
                 raise CodecError(f"{env.kind.value}: unexpected signature")
             if env.kind is Kind.AGGREGATE:
-                bound, body = self._open_aggregate(env.sender, env.body)
+                bound, body = self.open_from("aggregate", env.sender, env.body)
         else:
             self.verify(env.sender, env.kind, env.body, env.signature)
         message = codec.decode_body(env.kind, body)
@@ -219,15 +220,3 @@ class Keyring:
             if bound is None or (message.round_id, message.announce_digest) != (bound.round_id, bound.announce):
                 raise AuthError(f"aggregate from {env.sender!r}: body and binding disagree")
         return env.sender, message
-
-    def _open_aggregate(self, sender: str, sealed: bytes) -> tuple[Binding, bytes]:
-        try:
-            plain = self._box(sender).decrypt(sealed)
-        except (nacl.exceptions.CryptoError, ValueError, TypeError) as exc:
-            raise AuthError(f"aggregate from {sender!r} does not open") from exc
-        got, body = binding.split(plain)
-        want = Binding("aggregate", self.zone, got.round_id, sender, self.identity.node_id, got.announce)
-        wrong = binding.mismatch(got, want)
-        if wrong is not None:
-            raise AuthError(f"aggregate from {sender!r} is bound to another {wrong}")
-        return got, body

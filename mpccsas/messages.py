@@ -196,6 +196,14 @@ class Announce:
         return (*self.members, self.dummy) if self.dummy is not None else self.members
 
 
+def _check_sealed(m: Share | GroupKey) -> None:
+    _check_round(m.round_id)
+    _check_id("sender", m.sender)
+    _check_id("recipient", m.recipient)
+    if not isinstance(m.sealed, bytes) or not m.sealed:
+        raise ValueError("sealed payload must be non-empty bytes")
+
+
 @dataclass(frozen=True, slots=True)
 class Share:
     round_id: int
@@ -205,11 +213,7 @@ class Share:
     """The share's Vector encoding, sealed to the recipient (see codec.encode_vector)."""
 
     def __post_init__(self) -> None:
-        _check_round(self.round_id)
-        _check_id("sender", self.sender)
-        _check_id("recipient", self.recipient)
-        if not isinstance(self.sealed, bytes) or not self.sealed:
-            raise ValueError("sealed payload must be non-empty bytes")
+        _check_sealed(self)
 
 
 @dataclass(frozen=True, slots=True)
@@ -223,11 +227,7 @@ class GroupKey:
     sealed: bytes
 
     def __post_init__(self) -> None:
-        _check_round(self.round_id)
-        _check_id("sender", self.sender)
-        _check_id("recipient", self.recipient)
-        if not isinstance(self.sealed, bytes) or not self.sealed:
-            raise ValueError("sealed payload must be non-empty bytes")
+        _check_sealed(self)
 
 
 @dataclass(frozen=True, slots=True)

@@ -53,10 +53,6 @@ class Counters:
         with self._lock:
             return dict(self._counts)
 
-    def total(self) -> int:
-        with self._lock:
-            return sum(self._counts.values())
-
 
 class Inbox:
     def __init__(self, counters: Counters, *, data_max: int = DATA_MAX, data_max_bytes: int = DATA_MAX_BYTES,
@@ -136,7 +132,3 @@ class Inbox:
                 if remaining <= 0:
                     return None
                 self._cond.wait(remaining)
-
-    def __len__(self) -> int:
-        with self._cond:
-            return len(self._ready) + len(self._control) + len(self._data)

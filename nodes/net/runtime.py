@@ -299,7 +299,7 @@ class NodeRuntime:
             self._park(env.sender, item)
             return None
         try:
-            return self.keyring.unpack(item.payload)
+            return self.keyring.open_envelope(env)
         except CodecError as exc:
             self.count("malformed", f"{item.tag} from {env.sender}: {exc}", item.payload)
         except AuthError as exc:

@@ -424,7 +424,7 @@ def test_a_vehicle_killed_while_the_fleet_starts_is_an_event_and_restarted(
     deadline = time.monotonic() + 60.0
     while not (pids := harness.live_pids_mentioning(victim_key)):
         assert time.monotonic() < deadline and cli.returncode is None, cli.stderr_tail()
-        time.sleep(0.01)  # watching /proc for the child to exist: there is nothing to wait on
+        time.sleep(0.01)  # poll: /proc until the child exists; it prints nothing before READY
     harness.kill_pids(pids)
     assert cli.wait(120.0) == 0, cli.stderr_tail()
     assert "Traceback" not in cli.stderr_tail(200)
