@@ -196,25 +196,35 @@ class BaseStationMachine:
         return (self.phase, self._next_round, () if r is None else tuple(sorted(r.sums)))
 
     def suspects(self) -> tuple[str, ...]:
-        """Who most likely stalled the current round, from whose aggregates are missing.
+        """Who may have stalled the current round, from whose aggregates are missing.
 
-        A member that withholds its shares leaves each of its out-neighbours without an
-        aggregate, so it is an in-neighbour of every member missing one: that common
-        in-neighbour is named. If no single member explains every gap (several culprits, or the
-        withholder also kept its own aggregate back), the members missing an aggregate are
-        named. The dummy is never named (it is the base station's own service)."""
+        The base station sees only aggregates, so it names every member that could explain the
+        gaps alone (no receipts are exchanged):
+
+        - several aggregates missing: a member that is an in-neighbour of each of them (one that
+          withheld its shares from all its out-neighbours); if none is, the missing members;
+        - one missing (from y): y kept it back, or an in-neighbour kept y's share back. With a
+          single in-neighbour both are named (they cannot be told apart); with several, y is,
+          since one of them withholding from y alone looks the same (stated in README).
+
+        The dummy is never named (it is the base station's own service)."""
         r = self._round
         if r is None:
             return ()
         a = r.announce
+        members = set(a.members)
         missing = [c for c in a.contributors if c not in r.sums]
         if not missing:
             return ()
-        common = set(a.members)
-        for y in missing:
-            common &= set(a.in_of(y))
-        named = sorted(common) if common else sorted(missing)
-        return tuple(v for v in named if v != a.dummy)
+        if len(missing) == 1:
+            ins = [v for v in a.in_of(missing[0]) if v in members]
+            named = {missing[0], *ins} if len(ins) == 1 else {missing[0]}
+        else:
+            common = members - set(missing)
+            for y in missing:
+                common &= set(a.in_of(y))
+            named = common or set(missing)
+        return tuple(sorted(v for v in named if v != a.dummy))
 
     def missing(self) -> tuple[str, ...]:
         r = self._round

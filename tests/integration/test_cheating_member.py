@@ -3,9 +3,10 @@
 Case 1's six vehicles under the zone's group-permuted mask on a real router, with a real base
 station and dummy; one vehicle is a cheater:
 
-- a withholder keeps its member token but sends no share: the base station's abort names it
-  (its out-neighbours' aggregates are missing, and it is their common in-neighbour), and after
-  two aborts in a row it sits out, so the others' rounds complete again;
+- a withholder keeps its member token but sends no share: on the ring its out-neighbour's
+  aggregate is missing, and the base station, which cannot tell "no share came" from "the
+  aggregate was kept back", names both; after two aborts in a row both sit out, so the other
+  four's rounds complete again;
 - a liar adds -2^63 at the wire position of 5 km/h: the aggregate's minimum is there, but 5 km/h
   is outside the road's safe band (``[policy] advice_kmh = [30, 130]``), so no honest vehicle
   adopts it (README: a liar can steer the advice only inside the band).
@@ -30,6 +31,8 @@ pytestmark = pytest.mark.integration
 REPO = Path(__file__).resolve().parents[2]
 CASE1 = REPO / "configs" / "paper_case1.toml"
 CHEATER = "R018-1"
+WAITING = "R019-1"
+"""The cheater's only out-neighbour on the ring: the base cannot tell which of the two is silent."""
 
 
 def _config(tmp_path: Path) -> Path:
@@ -84,10 +87,10 @@ def test_a_withholding_member_is_named_and_sits_out(procs: ProcSet, router: Rout
     first_ok = next(i for i, r in enumerate(reports) if r["status"] == "ok")
     stalled = [r for r in reports[:first_ok] if r["status"] == "aborted"]
     assert 1 <= len(stalled) <= 2, [(r["status"], r["reason"]) for r in reports[: first_ok + 1]]
-    assert all(r["blamed"] == [CHEATER] for r in stalled), stalled
+    assert all(r["blamed"] == [CHEATER, WAITING] for r in stalled), stalled
     ok = [r for r in reports if r["status"] == "ok"]
-    assert all(CHEATER not in r["members"] and len(r["members"]) == 5 for r in ok), ok  # type: ignore[operator]
-    assert CHEATER in ok[0]["excluded"]  # type: ignore[operator]
+    assert all(not {CHEATER, WAITING} & set(r["members"]) and len(r["members"]) == 4 for r in ok), ok  # type: ignore[arg-type]
+    assert {CHEATER, WAITING} <= set(ok[0]["excluded"])  # type: ignore[arg-type]
 
 
 @pytest.mark.timeout(180)

@@ -442,4 +442,21 @@ def test_the_base_names_the_member_that_withheld_its_shares(topology: str) -> No
         if v not in waiting:
             base.handle(Aggregate(a.round_id, v, Vector.of(np.zeros(8, np.uint64)), "base", ad), 0.0, v)
     assert base.tick(10.0)  # deadline: aborted
-    assert base.suspects() == (withholder,)
+    if topology == "complete":
+        assert base.suspects() == (withholder,)  # the one in-neighbour of every missing aggregate
+    else:  # "c got no share from b" and "c kept its aggregate back" look alike: both are named
+        assert base.suspects() == tuple(sorted({withholder, *waiting}))
+
+
+def test_a_member_that_keeps_its_aggregate_back_cannot_get_others_named() -> None:
+    """In a complete graph a member withholding only its own aggregate is named alone (before,
+    its every in-neighbour was, and two aborts excluded them all)."""
+    ids = ["a", "b", "c", "d"]
+    base = BaseStationMachine("base", RoundParams(grid=SpeedGrid(5, 140, 8)))
+    everyone = {v: [u for u in ids if u != v] for v in ids}
+    (a,) = [m for m in base.start_round(ids, Digraph.from_edges(ids, everyone), 0.0) if isinstance(m, Announce)]
+    ad = codec.announce_digest(a)
+    for v in ("a", "b", "d"):
+        base.handle(Aggregate(a.round_id, v, Vector.of(np.zeros(8, np.uint64)), "base", ad), 0.0, v)
+    assert base.tick(10.0)
+    assert base.suspects() == ("c",)
