@@ -93,6 +93,10 @@ class BaseStationMachine:
     def in_progress(self) -> bool:
         return self._round is not None and self._round.phase is Phase.COLLECTING
 
+    def deadline(self) -> float | None:
+        """When :meth:`tick` aborts the round in progress (None: no round in progress)."""
+        return self._round.deadline if self._round is not None and self.in_progress() else None
+
     def start_round(self, members: Iterable[str], graph: Digraph, now: float, *, epoch: int = 0) -> list[Output]:
         """Announce a round over ``members`` using ``graph`` (restricted to the members).
 

@@ -28,7 +28,7 @@ DIGEST_BYTES = 32
 NO_DIGEST = b"\0" * DIGEST_BYTES
 """The digest of a payload that answers no announce (none so far: every sealed kind does)."""
 
-SEAL_KINDS = frozenset({"share", "aggregate", "advice", "groupkey"})
+SEAL_KINDS = frozenset({"share", "aggregate", "advice", "groupkey", "nack"})
 SIGN_KINDS = frozenset({"announce", "result", "abort", "advice", "report", "graph", "positions"})
 
 

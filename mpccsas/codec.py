@@ -3,7 +3,8 @@
 Layout. Every message travels as an **envelope**, a msgpack map with exactly these keys::
 
     {"v": int  protocol version (PROTOCOL_VERSION),
-     "k": str  message kind ("announce" | "share" | "aggregate" | "result" | "abort" | "groupkey"),
+     "k": str  message kind ("announce" | "share" | "aggregate" | "result" | "abort" | "groupkey" |
+              "nack"),
      "f": str  the sender's node id (whose key signed or sealed it),
      "b": bin  the body: a msgpack map, below,
      "s": bin  Ed25519 signature over "b" (64 bytes), or empty for messages that have one
@@ -17,6 +18,7 @@ Bodies (all keys required, no others allowed)::
                cb:float
     share    : r:int from:str to:str sealed:bin
     groupkey : r:int from:str to:str sealed:bin   (the 32-byte group key, sealed to "to")
+    nack     : r:int from:str to:str sealed:bin   (a binding header only: "resend to me")
     aggregate: r:int from:str to:str vec:VEC ad:bin(32)
     result   : r:int idx:[int] mem:[str] ad:bin(32)
     abort    : r:int why:str
@@ -56,6 +58,7 @@ from .messages import (
     Kind,
     MaskMode,
     Message,
+    Nack,
     Result,
     Share,
     Vector,
@@ -93,6 +96,7 @@ BODY_KEYS: dict[Kind, frozenset[str]] = {
     ),
     Kind.SHARE: frozenset({"r", "from", "to", "sealed"}),
     Kind.GROUPKEY: frozenset({"r", "from", "to", "sealed"}),
+    Kind.NACK: frozenset({"r", "from", "to", "sealed"}),
     Kind.AGGREGATE: frozenset({"r", "from", "to", "vec", "ad"}),
     Kind.RESULT: frozenset({"r", "idx", "mem", "ad"}),
     Kind.ABORT: frozenset({"r", "why"}),
@@ -228,7 +232,7 @@ def encode_body(message: Message) -> bytes:
             "mask": message.mask.value, "a": float(message.affine_a), "b": float(message.affine_b),
             "to": float(message.timeout_s), "ep": message.epoch, "cb": float(message.cost_bound),
         }  # fmt: skip
-    elif isinstance(message, (Share, GroupKey)):
+    elif isinstance(message, (Share, GroupKey, Nack)):
         obj = {"r": message.round_id, "from": message.sender, "to": message.recipient, "sealed": message.sealed}
     elif isinstance(message, Aggregate):
         obj = {"r": message.round_id, "from": message.sender, "to": message.recipient,
@@ -248,6 +252,10 @@ def _enum(enum: type, value: str, what: str) -> Any:
         return enum(value)
     except ValueError as exc:
         raise CodecError(f"{what}: unknown value {show(value)}") from exc
+
+
+_SEALED_TYPES: dict[Kind, type] = {Kind.SHARE: Share, Kind.GROUPKEY: GroupKey, Kind.NACK: Nack}
+"""Kinds whose body is routing fields plus one payload sealed to the recipient."""
 
 
 def decode_body(kind: Kind, body: bytes) -> Message:
@@ -275,9 +283,9 @@ def decode_body(kind: Kind, body: bytes) -> Message:
             timeout_s=_typed(m, "to", float, what), epoch=_typed(m, "ep", int, what),
             cost_bound=_typed(m, "cb", float, what),
         )  # fmt: skip
-    if kind in (Kind.SHARE, Kind.GROUPKEY):
+    if kind in _SEALED_TYPES:
         return _build(  # type: ignore[no-any-return]
-            Share if kind is Kind.SHARE else GroupKey, what, round_id=r, sender=_typed(m, "from", str, what),
+            _SEALED_TYPES[kind], what, round_id=r, sender=_typed(m, "from", str, what),
             recipient=_typed(m, "to", str, what), sealed=_typed(m, "sealed", bytes, what),
         )  # fmt: skip
     if kind is Kind.AGGREGATE:

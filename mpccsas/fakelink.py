@@ -3,7 +3,9 @@
 Every message is packed (codec + signature or sealing) by its sender's keyring and unpacked by
 the receiver's, exactly as over zenoh, so the unit tests and the paper experiment exercise the
 full stack without a network. Delivery order can be shuffled by an injected Generator to show
-that arrival order does not matter.
+that arrival order does not matter, and the vehicle-to-vehicle hop (shares, group keys, nacks)
+can lose frames at a given rate; time then advances from one machine deadline to the next, so
+the nacks and resends that recover a lost frame run as they would on a real clock.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from .basestation import BaseStationMachine
 from .errors import MpccsasError
 from .events import Accepted, Advice, Clipped, Decided, Output, Refused, Rejected, RoundFailed
 from .graph import Digraph
-from .messages import Abort, Aggregate, Announce, GroupKey, Message, Result, Share, kind_of
+from .messages import Abort, Aggregate, Announce, GroupKey, Message, Nack, Result, Share, kind_of
 from .vehicle import ParticipantMachine
 
 
@@ -35,6 +37,10 @@ class RoundOutcome:
     """Per party, what it accepted (machines with ``transcript`` set)."""
     bytes_by_kind: Counter[str] = field(default_factory=Counter)
     messages_by_kind: Counter[str] = field(default_factory=Counter)
+    lost_by_kind: Counter[str] = field(default_factory=Counter)
+    """Frames the lossy V2V hop dropped (``loss``), by kind."""
+    ended_at: float = 0.0
+    """The link's clock when the round ended (its start plus the waits for nacks)."""
 
 
 def make_keyrings(ids: Iterable[str], rng: np.random.Generator, zone: str = "zone-0") -> dict[str, Keyring]:
@@ -56,11 +62,17 @@ class FakeLink:
         participants: dict[str, ParticipantMachine],
         *,
         shuffle: np.random.Generator | None = None,
+        loss: float = 0.0,
+        loss_rng: np.random.Generator | None = None,
     ) -> None:
+        if not 0.0 <= loss < 1.0 or (loss and loss_rng is None):
+            raise ValueError("loss must be in [0, 1) and a loss needs a loss_rng")
         self.base = base
         self.keyrings = keyrings
         self.participants = participants
         self._shuffle = shuffle
+        self._loss = loss
+        self._loss_rng = loss_rng
         self._queue: deque[tuple[str, bytes]] = deque()
 
     def _post(self, sender: str, message: Message, outcome: RoundOutcome) -> None:
@@ -68,13 +80,17 @@ class FakeLink:
         kind = kind_of(message).value
         if isinstance(message, (Announce, Result, Abort)):
             targets = list(self.participants)
-        elif isinstance(message, (Share, GroupKey)):
+        elif isinstance(message, (Share, GroupKey, Nack)):
             targets = [message.recipient]
         elif isinstance(message, Aggregate):
             targets = [self.base.base_id]
+        v2v = isinstance(message, (Share, GroupKey, Nack))
         for t in targets:
             outcome.bytes_by_kind[kind] += len(data)
             outcome.messages_by_kind[kind] += 1
+            if v2v and self._loss and self._loss_rng is not None and self._loss_rng.random() < self._loss:
+                outcome.lost_by_kind[kind] += 1
+                continue
             self._queue.append((t, data))
 
     def _emit(self, sender: str, outputs: list[Output], outcome: RoundOutcome) -> None:
@@ -101,9 +117,24 @@ class FakeLink:
         self._queue.append((recipient, data))
 
     def run_round(self, members: Iterable[str], graph: Digraph, now: float = 0.0, epoch: int = 0) -> RoundOutcome:
+        """One round to its end: delivered at ``now`` while nothing is lost; otherwise the clock
+        moves to each next deadline (nacks, then the timeout) until the base station decides
+        or aborts."""
         outcome = RoundOutcome()
         self._emit(self.base.base_id, self.base.start_round(members, graph, now, epoch=epoch), outcome)
         self.drain(now, outcome)
+        while self.base.in_progress():
+            waits = [d for p in self.participants.values() if (d := p.deadline()) is not None]
+            base_deadline = self.base.deadline()
+            if base_deadline is not None:
+                waits.append(base_deadline)
+            # Just past the earliest deadline: a deadline passes strictly after its instant.
+            now = max(now, min(waits)) + 1e-6
+            for pid, machine in self.participants.items():
+                self._emit(pid, machine.tick(now), outcome)
+            self._emit(self.base.base_id, self.base.tick(now), outcome)
+            self.drain(now, outcome)
+        outcome.ended_at = now
         return outcome
 
     def drain(self, now: float, outcome: RoundOutcome) -> None:

@@ -5,7 +5,9 @@ Construction validates every field, so a message object that exists is well form
 little-endian bytes) and checked against the round's announce by the state machines.
 
 Round flow: Announce (base -> all), Share (vehicle -> out-neighbour, sealed), Aggregate
-(vehicle/dummy -> base, signed), Result (base -> all, signed) or Abort (base -> all, signed).
+(vehicle/dummy -> base, sealed), Result (base -> all, signed) or Abort (base -> all, signed);
+GroupKey (leader -> member, sealed) in group-masked rounds, and Nack (member -> the peer whose
+share or key it still waits for, sealed) where the radio lost one.
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ class Kind(StrEnum):
     RESULT = "result"
     ABORT = "abort"
     GROUPKEY = "groupkey"
+    NACK = "nack"
 
 
 class Arithmetic(StrEnum):
@@ -196,7 +199,7 @@ class Announce:
         return (*self.members, self.dummy) if self.dummy is not None else self.members
 
 
-def _check_sealed(m: Share | GroupKey) -> None:
+def _check_sealed(m: Share | GroupKey | Nack) -> None:
     _check_round(m.round_id)
     _check_id("sender", m.sender)
     _check_id("recipient", m.recipient)
@@ -220,6 +223,22 @@ class Share:
 class GroupKey:
     """The round's group key, from the member set's leader (its smallest id) to one member,
     sealed to it: the members agree on their masks without the base station."""
+
+    round_id: int
+    sender: str
+    recipient: str
+    sealed: bytes
+
+    def __post_init__(self) -> None:
+        _check_sealed(self)
+
+
+@dataclass(frozen=True, slots=True)
+class Nack:
+    """ "Send me again what you sent me this round": from a member still waiting for a share
+    (or the group key) to the one that owes it, sealed to it with an empty payload, so only
+    that member could have asked and a router cannot replay it into another round. The answer
+    is the very same sealed bytes, so a resend reveals nothing new."""
 
     round_id: int
     sender: str
@@ -283,8 +302,8 @@ class Abort:
             raise ValueError("reason must be a str of at most 256 chars")
 
 
-Message = Announce | Share | Aggregate | Result | Abort | GroupKey
-MESSAGE_TYPES = (Announce, Share, Aggregate, Result, Abort, GroupKey)
+Message = Announce | Share | Aggregate | Result | Abort | GroupKey | Nack
+MESSAGE_TYPES = (Announce, Share, Aggregate, Result, Abort, GroupKey, Nack)
 
 KIND_OF: dict[type, Kind] = {
     Announce: Kind.ANNOUNCE,
@@ -293,6 +312,7 @@ KIND_OF: dict[type, Kind] = {
     Result: Kind.RESULT,
     Abort: Kind.ABORT,
     GroupKey: Kind.GROUPKEY,
+    Nack: Kind.NACK,
 }
 
 

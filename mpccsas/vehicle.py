@@ -10,6 +10,12 @@ encodes it in the ring (or keeps reals in the paper mode), splits it into deg+ +
 one, seals one to each out-neighbour; once every in-neighbour's share is in it sends the sum of
 what it kept and received to the base station; the result's index maps back to a speed.
 The dummy does the same with no secret of its own: it only sums what its in-neighbours sent.
+
+Lost shares (a radio hop drops packets): a member still waiting for a share or the group key
+``resend_s`` after the round began sends a :class:`Nack` to each peer that owes it one, and
+again every ``resend_s``; the peer answers with the very same sealed bytes (at most
+``MAX_RESENDS`` times per peer and round). Nothing is recomputed, so a resend reveals nothing
+and a round never mixes two versions of a share.
 """
 
 from __future__ import annotations
@@ -35,6 +41,7 @@ from .messages import (
     Kind,
     MaskMode,
     Message,
+    Nack,
     Result,
     Share,
     Vector,
@@ -47,6 +54,13 @@ CostFn = Callable[[F64], F64]
 
 MAX_BUFFERED = 1024
 IN_PROGRESS = (Phase.AWAITING_KEY, Phase.SHARING, Phase.AWAITING_RESULT)
+WAITING = (Phase.AWAITING_KEY, Phase.SHARING)
+"""Phases in which a member waits for its peers' shares or key (and nacks them when late)."""
+RESEND_FRACTION = 0.125
+"""Default ``resend_s`` as a fraction of the announced timeout: seven nacks fit in a round."""
+MAX_RESENDS = 8
+"""Resends a member owes one peer per round: a peer that nacks more is rejected, so a
+misbehaving member cannot make another flood the radio."""
 MAX_ROUNDS_AHEAD = 2**20
 """How far past the last announced round an early share may be (ids come from the base
 station's clock in ms, so a restarted base jumps ahead by its downtime); before any announce,
@@ -104,14 +118,24 @@ class _Round:
     """Our cost on the round's grid (clipped), kept while we wait for the group key."""
     key_from: bytes | None = None
     """The sealed group key we took this round (a repeat is harmless, another one is not)."""
+    sent: dict[str, list[Share | GroupKey]] = field(default_factory=dict)
+    """What we sent each peer this round, kept as sent: a nack gets the same bytes again."""
+    resent: dict[str, int] = field(default_factory=dict)
+    nack_at: float = float("inf")
+    """When we next nack the peers we still wait for."""
 
 
 class ParticipantMachine:
     """Shared machinery of vehicles and the dummy: round tracking, buffering, aggregation."""
 
-    def __init__(self, node_id: str, base_id: str, sealer: Sealer) -> None:
+    def __init__(self, node_id: str, base_id: str, sealer: Sealer, *, resend_s: float | None = None) -> None:
+        if resend_s is not None and not resend_s > 0:
+            raise ValueError(f"resend_s must be > 0, got {resend_s}")
         self.node_id = node_id
         self.base_id = base_id
+        self.resend_s = resend_s
+        """How long a member waits for a peer's share or key before it nacks (None: a fraction
+        of the announced timeout)."""
         self.transcript = False
         """When set, every accepted message also yields an :class:`Accepted` event."""
         self._sealer = sealer
@@ -145,7 +169,7 @@ class ParticipantMachine:
         if rid <= self._last_round_id and (self._round is None or rid != self._round.announce.round_id):
             raise self._error("stale round", message, sender)
         if self._round is None or rid > self._round.announce.round_id:
-            if isinstance(message, (Share, GroupKey)):
+            if isinstance(message, (Share, GroupKey, Nack)):
                 return self._buffer_early(message)
             raise self._error(f"{kind_of(message).value} for a round not announced", message, sender)
         handler = _TABLE.get((self._round.phase, kind_of(message)))
@@ -156,6 +180,8 @@ class ParticipantMachine:
     def deadline(self) -> float | None:
         """When :meth:`tick` next has something to do (None: nothing pending)."""
         r = self._round
+        if r is not None and r.phase in WAITING:
+            return min(r.deadline, r.nack_at)
         if r is not None and r.phase in IN_PROGRESS:
             return r.deadline
         return None
@@ -165,7 +191,23 @@ class ParticipantMachine:
         if r is not None and r.phase in IN_PROGRESS and now > r.deadline:
             r.phase = Phase.ABORTED
             return [RoundFailed(r.announce.round_id, "deadline passed")]
+        if r is not None and r.phase in WAITING and now >= r.nack_at:
+            r.nack_at = now + self._resend_after(r.announce)
+            return [self._nack(r, peer) for peer in self._owed(r)]
         return []
+
+    def _resend_after(self, a: Announce) -> float:
+        return self.resend_s if self.resend_s is not None else a.timeout_s * RESEND_FRACTION
+
+    def _owed(self, r: _Round) -> list[str]:
+        """Who still owes us a share (or, while we wait for it, the group key)."""
+        if r.phase is Phase.AWAITING_KEY:
+            return [leader(r.announce)]
+        return sorted(r.expected - set(r.vectors))
+
+    def _nack(self, r: _Round, peer: str) -> Nack:
+        bound = Binding("nack", self._sealer.zone, r.announce.round_id, self.node_id, peer, r.digest)
+        return Nack(r.announce.round_id, self.node_id, peer, self._sealer.seal(bound, b""))
 
     # ------------------------------------------------------------ handlers
     def _on_announce(self, a: Announce, now: float) -> list[Output]:
@@ -194,6 +236,7 @@ class ParticipantMachine:
                 out.append(Refused(a.round_id, refusal))
             return out
         self._round = _Round(a, Phase.SHARING, now + a.timeout_s, frozenset(a.in_of(self.node_id)), digest)
+        self._round.nack_at = now + self._resend_after(a)
         out.extend(self._start(self._round))
         for key in sorted(k for k in self._buffer if k[0] == a.round_id):
             share = self._buffer.pop(key)
@@ -247,6 +290,30 @@ class ParticipantMachine:
     def _take_key(self, r: _Round, key: bytes) -> list[Output]:
         raise self._error("this node takes no group key")
 
+    def _on_nack(self, n: Nack, now: float) -> list[Output]:
+        r = self._current()
+        a = r.announce
+        owes = set(a.out_of(self.node_id)) if self.node_id in dict(a.graph) else set()
+        if self.node_id in a.members and leader(a) == self.node_id and a.mask is not MaskMode.AFFINE:
+            owes |= set(a.members) - {self.node_id}
+        if n.recipient != self.node_id or n.sender not in owes:
+            raise self._error("nack from a node we owe nothing this round", n)
+        try:
+            self._sealer.unseal(self._share_binding(n, r.digest), n.sealed)
+        except AuthError as exc:
+            raise self._error(f"nack rejected: {exc}", n) from exc
+        sent = r.sent.get(n.sender)
+        if not sent:
+            return []  # not sent yet (we wait for the group key ourselves): it comes when we can
+        if r.resent.get(n.sender, 0) >= MAX_RESENDS:
+            raise self._error("too many nacks from this node this round", n)
+        r.resent[n.sender] = r.resent.get(n.sender, 0) + 1
+        return list(sent)
+
+    def _on_late_nack(self, n: Nack, now: float) -> list[Output]:
+        """A nack once the round ended: the peer's copy of the end is on its way."""
+        return []
+
     def _on_duplicate_share(self, s: Share, now: float) -> list[Output]:
         r = self._current()
         if r.received.get(s.sender) == s.sealed:
@@ -297,7 +364,9 @@ class ParticipantMachine:
         assert self._round is not None
         return self._round
 
-    def _buffer_early(self, s: Share | GroupKey) -> list[Output]:
+    def _buffer_early(self, s: Share | GroupKey | Nack) -> list[Output]:
+        if isinstance(s, Nack):
+            raise self._error("nack for a round not announced", s)
         what = kind_of(s).value
         if self._last_round_id >= 0 and s.round_id > self._last_round_id + MAX_ROUNDS_AHEAD:
             raise self._error(f"{what} for a round too far ahead", s)
@@ -319,7 +388,7 @@ class ParticipantMachine:
         self._buffer[key] = s
         return []
 
-    def _share_binding(self, s: Share | GroupKey, digest: bytes) -> Binding:
+    def _share_binding(self, s: Share | GroupKey | Nack, digest: bytes) -> Binding:
         return Binding(kind_of(s).value, self._sealer.zone, s.round_id, s.sender, self.node_id, digest)
 
     def _drop_buffer_below(self, round_id: int) -> None:
@@ -370,6 +439,11 @@ _TABLE: dict[tuple[Phase, Kind], _Handler] = {
     (Phase.IDLE, Kind.RESULT): ParticipantMachine._on_observed,
     (Phase.IDLE, Kind.ABORT): ParticipantMachine._on_observed,
     (Phase.ABORTED, Kind.ABORT): ParticipantMachine._on_repeat,
+    (Phase.AWAITING_KEY, Kind.NACK): ParticipantMachine._on_nack,
+    (Phase.SHARING, Kind.NACK): ParticipantMachine._on_nack,
+    (Phase.AWAITING_RESULT, Kind.NACK): ParticipantMachine._on_nack,
+    (Phase.DONE, Kind.NACK): ParticipantMachine._on_late_nack,
+    (Phase.ABORTED, Kind.NACK): ParticipantMachine._on_late_nack,
 }
 """Legal (phase, kind) pairs for the current round; any other pair raises."""
 
@@ -397,8 +471,9 @@ class VehicleMachine(ParticipantMachine):
         *,
         real_rng: np.random.Generator | None = None,
         policy: Policy | None = None,
+        resend_s: float | None = None,
     ) -> None:
-        super().__init__(node_id, base_id, sealer)
+        super().__init__(node_id, base_id, sealer, resend_s=resend_s)
         self._cost = cost
         self._draw = draw
         self._real_rng = real_rng
@@ -431,7 +506,9 @@ class VehicleMachine(ParticipantMachine):
         for member in a.members:
             if member != self.node_id:
                 bound = Binding("groupkey", self._sealer.zone, a.round_id, self.node_id, member, r.digest)
-                out.append(GroupKey(a.round_id, self.node_id, member, self._sealer.seal(bound, key)))
+                gk = GroupKey(a.round_id, self.node_id, member, self._sealer.seal(bound, key))
+                r.sent.setdefault(member, []).append(gk)
+                out.append(gk)
         return [*out, *self._share(r, key)]
 
     def _take_key(self, r: _Round, key: bytes) -> list[Output]:
@@ -463,7 +540,9 @@ class VehicleMachine(ParticipantMachine):
         for recipient, share in zip(outs, shares[1:], strict=True):
             bound = Binding("share", self._sealer.zone, a.round_id, self.node_id, recipient, r.digest)
             sealed = self._sealer.seal(bound, codec.encode_vector(Vector.of(share)))
-            out.append(Share(a.round_id, self.node_id, recipient, sealed))
+            msg = Share(a.round_id, self.node_id, recipient, sealed)
+            r.sent.setdefault(recipient, []).append(msg)
+            out.append(msg)
         return out
 
     def _advice(self, r: _Round, res: Result) -> list[Output]:

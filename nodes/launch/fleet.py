@@ -54,6 +54,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="start again any node that dies (each death and restart is an event in fleet.json)",
     )
     parser.add_argument(
+        "--v2v-loss",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="emulate a lossy radio: every vehicle and the dummy drop each incoming share, group key "
+        "and nack with probability P (default 0); fleet.json's v2v says what was lost and resent",
+    )
+    parser.add_argument(
         "--transcripts",
         action="store_true",
         help="the base station and every vehicle write what they accept to OUT/transcripts/<id>.jsonl",
@@ -83,6 +91,8 @@ class Fleet:
     """Whether the base station and the vehicles write transcripts under ``out/transcripts``."""
     restart_dead: bool = False
     """Start again any node that dies (at any moment, before its READY line included)."""
+    v2v_loss: float = 0.0
+    """Emulated loss rate of the radio hop, passed to the vehicles and the dummy (``--v2v-loss``)."""
     events: list[dict[str, Any]] = field(default_factory=list)
     """``{t, node, what}`` for every node that died or was restarted (fleet.json ``events``)."""
     _expected_exit: set[str] = field(default_factory=set)
@@ -102,6 +112,9 @@ class Fleet:
         for ep in self.connect:
             args += ["--connect", ep]
         return args
+
+    def _radio(self) -> list[str]:
+        return ["--v2v-loss", repr(self.v2v_loss)] if self.v2v_loss else []
 
     def _spawn(self, name: str, argv: list[str], log: str | None = None) -> Proc:
         log_path = self.logs / f"{log or name}.log"
@@ -149,7 +162,8 @@ class Fleet:
         dummy_key = self.provisioner.issue(DUMMY_ID, "dummy")
         base_key = self.provisioner.issue(BASE_ID, "base")
         self._spawn(
-            DUMMY_ID, ["dummy", *self._common(dummy_key), "--zone", self.zone.zone, "--base-id", BASE_ID]
+            DUMMY_ID,
+            ["dummy", *self._common(dummy_key), "--zone", self.zone.zone, "--base-id", BASE_ID, *self._radio()],
         ).wait_ready(READY_TIMEOUT_S)
         self.started_counts["dummy"] += 1
         base_args = ["base", *self._common(base_key), "--config", str(self.config_path), "--dummy-id", DUMMY_ID,
@@ -180,6 +194,7 @@ class Fleet:
                 str(self.config_path),
                 *(arg for recipient in self.advice_to for arg in ("--advice-to", recipient)),
                 *self._transcript(vehicle_id),
+                *self._radio(),
             ],
         )
         self.started_counts["vehicles"] += 1
@@ -320,13 +335,15 @@ def run(args: argparse.Namespace) -> int:
     period = args.period if args.period is not None else zone.period_s
     if not period > 0:
         raise ConfigError(f"--period: must be > 0, got {period}")
+    if not 0.0 <= args.v2v_loss < 1.0:
+        raise ConfigError(f"--v2v-loss: must be in [0, 1), got {args.v2v_loss}")
     connect = args.connect or [zconfig.DEFAULT_ROUTER_ENDPOINT]
     for ep in connect:
         zconfig.validate_endpoint(ep, field="--connect")
     vehicles = zone.vehicle_ids()
     timeout = args.timeout or (120.0 + args.rounds * (period + zone.round.timeout_s))
     fleet = Fleet(zone, args.config, connect, args.out, period, args.log_level, transcripts=args.transcripts,
-                  restart_dead=args.restart_dead)  # fmt: skip
+                  restart_dead=args.restart_dead, v2v_loss=args.v2v_loss)  # fmt: skip
     failure = ""
     records: list[dict[str, Any]] = []
     alive: dict[str, bool] = {}
@@ -354,7 +371,11 @@ def run(args: argparse.Namespace) -> int:
         return 130
     finally:
         fleet.stop()
-    by_node = {name: stats.get("rejected", {}) for name, stats in fleet.node_stats().items()}
+    node_stats = fleet.node_stats()
+    by_node = {name: stats.get("rejected", {}) for name, stats in node_stats.items()}
+    v2v: Counter[str] = Counter()
+    for stats in node_stats.values():
+        v2v.update(stats.get("traffic", {}))
     by_node["launcher"] = dict(observer.rejected)
     rejected: Counter[str] = Counter()
     for counts in by_node.values():
@@ -365,6 +386,7 @@ def run(args: argparse.Namespace) -> int:
         "observer_rejected": dict(observer.rejected), "wall_s": time.monotonic() - t0,
         "rejected": dict(sorted(rejected.items())), "rejected_by_node": by_node, "alive_at_end": alive,
         "events": fleet.events, "restarts": dict(fleet.restarts), "error": failure or None,
+        "v2v": {"loss": args.v2v_loss, **dict(sorted(v2v.items()))},
     }  # fmt: skip
     write_json(args.out / "fleet.json", result)
     if failure:

@@ -26,6 +26,7 @@ FRAME_LIMITS: dict[str, int] = {
     "share": MAX_VECTOR_BYTES + 4 * _KIB,  # one sealed vector, its header and envelope
     "aggregate": MAX_VECTOR_BYTES + 4 * _KIB,
     "groupkey": 4 * _KIB,  # 32 sealed bytes, a binding header and an envelope
+    "nack": 4 * _KIB,  # a sealed binding header and an envelope
     # signed reports (nodes/net/reports.py)
     "graph": 2 * _MIB,
     "positions": 2 * _MIB,

@@ -31,7 +31,7 @@ import zenoh
 from mpccsas import certs, codec
 from mpccsas.auth import KeyDirectory, Keyring
 from mpccsas.errors import AuthError, CodecError, ConfigError, MpccsasError
-from mpccsas.messages import Abort, Aggregate, Announce, GroupKey, Message, Result, Share, valid_id
+from mpccsas.messages import Abort, Aggregate, Announce, GroupKey, Message, Nack, Result, Share, valid_id
 from nodes.net import lifecycle, limits, reports, topics
 from nodes.net.inbox import Counters, Inbox, Item
 from nodes.net.keys import NodeKeys
@@ -94,6 +94,8 @@ class NodeRuntime:
         self.keys = keys
         self.log = log
         self.counters = Counters()
+        self.traffic = Counters()
+        """What the node did on the radio hop (nacks, resends, emulated losses): not rejections."""
         self.inbox = Inbox(self.counters)
         self.directory = KeyDirectory()
         self.directory.add(keys.identity.node_id, keys.identity.public_key)
@@ -389,7 +391,8 @@ class NodeRuntime:
         self.count(reason, detail)
 
     def stats(self) -> dict[str, Any]:
-        return {"rejected": self.rejected, "known_keys": len(self.directory.snapshot()), "parked": len(self._parked)}
+        return {"rejected": self.rejected, "traffic": self.traffic.snapshot(),
+                "known_keys": len(self.directory.snapshot()), "parked": len(self._parked)}  # fmt: skip
 
     # ---------------------------------------------------------------- sending
     def publish(self, key: str, data: bytes) -> None:
@@ -411,6 +414,8 @@ class NodeRuntime:
             self.publish(topics.share(self.zone, message.recipient), data)
         elif isinstance(message, GroupKey):
             self.publish(topics.groupkey(self.zone, message.recipient), data)
+        elif isinstance(message, Nack):
+            self.publish(topics.nack(self.zone, message.recipient), data)
         elif isinstance(message, Aggregate):
             self.publish(topics.aggregate(self.zone), data)
         elif isinstance(message, Announce):

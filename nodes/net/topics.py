@@ -4,6 +4,7 @@
     mpccsas/<zone>/base/result         base -> all       Result | Abort (signed)
     mpccsas/<zone>/share/<recipient>   vehicle -> one    Share (vector sealed to the recipient)
     mpccsas/<zone>/gkey/<recipient>    leader -> member  GroupKey (the round's group key, sealed)
+    mpccsas/<zone>/nack/<recipient>    member -> peer    Nack: resend the share/key I still wait for
     mpccsas/<zone>/aggregate           vehicle -> base   Aggregate (sealed to the base station)
     mpccsas/<zone>/member/<id>         liveliness token of a vehicle that opted in
     mpccsas/<zone>/cert/<id>           queryable: the node's CA-signed certificate
@@ -46,6 +47,10 @@ def share(zone: str, recipient: str) -> str:
 
 def groupkey(zone: str, recipient: str) -> str:
     return f"{PREFIX}/{zone}/gkey/{recipient}"
+
+
+def nack(zone: str, recipient: str) -> str:
+    return f"{PREFIX}/{zone}/nack/{recipient}"
 
 
 def aggregate(zone: str) -> str:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import random
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -16,7 +17,7 @@ from typing import Any
 
 from mpccsas.errors import ConfigError, MpccsasError
 from mpccsas.events import Accepted, Advice, Clipped, Output, Refused, Rejected, RoundFailed
-from mpccsas.messages import MESSAGE_TYPES, Abort, Announce, MaskMode, Message, Result, Share
+from mpccsas.messages import MESSAGE_TYPES, Abort, Announce, GroupKey, MaskMode, Message, Nack, Result, Share
 from mpccsas.policy import Policy
 from mpccsas.sharing import bytes_source
 from mpccsas.vehicle import ParticipantMachine, VehicleMachine, leader
@@ -35,6 +36,15 @@ MAX_WAIT_S = 1.0
 threads is only acted on when the main thread wakes."""
 
 MachineFactory = Callable[[NodeRuntime, argparse.Namespace], ParticipantMachine]
+V2V_TAGS = frozenset({"share", "groupkey", "nack"})
+"""What travels vehicle to vehicle (the radio hop an emulated loss applies to)."""
+
+
+def _loss(value: str) -> float:
+    p = float(value)
+    if not 0.0 <= p < 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {value}")
+    return p
 
 
 def add_common(parser: argparse.ArgumentParser) -> None:
@@ -44,6 +54,14 @@ def add_common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--base-id", default="base", help="id of the zone's base station (default base)")
     parser.add_argument("--log-level", default="INFO", help="log level of this node (default INFO)")
     transcript.add_argument(parser, "what this node accepts (decrypted shares, results)")
+    parser.add_argument(
+        "--v2v-loss",
+        type=_loss,
+        default=0.0,
+        metavar="P",
+        help="emulate a lossy radio: drop each incoming share, group key or nack with probability P "
+        "(default 0; the round recovers them by nack and resend)",
+    )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -80,10 +98,15 @@ class ParticipantNode:
         self.me = rt.keys.identity.node_id
         self.shares_put: dict[int, tuple[int, int]] = {}  # round -> (shares, bytes) we put
         self.radio: RadioTruth | None = None
+        self.v2v_loss = 0.0
+        self._loss_rng = random.Random(os.urandom(16))  # an emulated radio, not a secret
         self._held: tuple[Announce, str, float, float] | None = None
         """An announce waiting for the bridge graph of its epoch: (announce, sender, t_wall, until)."""
 
     def on_item(self, item: Item) -> None:
+        if item.tag in V2V_TAGS and self.v2v_loss and self._loss_rng.random() < self.v2v_loss:
+            self.rt.traffic.add(f"v2v_lost_{item.tag}")
+            return
         if item.tag == "graph":
             self._on_graph(item)
             return
@@ -132,6 +155,8 @@ class ParticipantNode:
         except MpccsasError as exc:
             self.rt.reject(str(exc))
             return
+        if isinstance(message, Nack):
+            self.rt.traffic.add("resent", sum(isinstance(o, (Share, GroupKey)) for o in outputs))
         self.emit(outputs, t_wall)
 
     def emit(self, outputs: list[Output], t_wall: float) -> None:
@@ -154,6 +179,8 @@ class ParticipantNode:
                 self.rt.counters.add("clipped_points", o.points)
             elif isinstance(o, MESSAGE_TYPES):
                 sent = self.rt.send(o)
+                if isinstance(o, Nack):
+                    self.rt.traffic.add("nacks_sent")
                 if isinstance(o, Share):
                     if len(self.shares_put) > 64:  # rounds that never completed
                         self.shares_put.clear()
@@ -203,6 +230,8 @@ def serve(args: argparse.Namespace, role: str, make_machine: MachineFactory, rad
             rt.subscribe(topics.base_broadcasts(args.zone), "base", kind="announce")
             rt.subscribe(topics.share(args.zone, node.me), "share")
             rt.subscribe(topics.groupkey(args.zone, node.me), "groupkey")
+            rt.subscribe(topics.nack(args.zone, node.me), "nack")
+            node.v2v_loss = args.v2v_loss
             if radio is not None:
                 node.radio = radio
                 rt.subscribe(topics.graph(args.zone), "graph")

@@ -32,7 +32,7 @@ from mpccsas.auth import Keyring
 from mpccsas.basestation import BaseStationMachine
 from mpccsas.binding import Binding
 from mpccsas.graph import Digraph
-from mpccsas.messages import Abort, Aggregate, Announce, GroupKey, Result, Share, Vector
+from mpccsas.messages import Abort, Aggregate, Announce, GroupKey, Nack, Result, Share, Vector
 from mpccsas.sharing import bytes_source
 from mpccsas.vehicle import DummyMachine, VehicleMachine
 from nodes.net import keys as keyfiles
@@ -90,8 +90,8 @@ class Targets:
         }  # fmt: skip
         self.tags = {
             "base": ("aggregate", "graph", "member"),
-            "vehicle": ("base", "share", "groupkey"),
-            "dummy": ("base", "share"),
+            "vehicle": ("base", "share", "groupkey", "nack"),
+            "dummy": ("base", "share", "nack"),
             "observer": ("report", "advice"),
             "bridge": ("report", "advice"),
         }
@@ -110,6 +110,8 @@ class Targets:
             rings["base"].pack(a), rings[IDS[0]].pack(Share(1, IDS[0], IDS[1], sealed)),
             rings[IDS[0]].pack(GroupKey(1, IDS[0], IDS[1], rings[IDS[0]].seal(
                 Binding("groupkey", ZONE, 1, IDS[0], IDS[1], ad), bytes(32)))),
+            rings[IDS[0]].pack(Nack(1, IDS[0], IDS[1], rings[IDS[0]].seal(
+                Binding("nack", ZONE, 1, IDS[0], IDS[1], ad), b""))),
             rings[IDS[0]].pack(Aggregate(1, IDS[0], vec, "base", ad)),
             rings["base"].pack(Result(1, (2,), a.members, ad)), rings["base"].pack(Abort(1, "x")),
             reports.seal_advice(rings[IDS[0]], "launcher", 1, {"r": 1, "speed": 50.0, "idx": 2, "t": 0.0}),
@@ -139,6 +141,7 @@ def _key(tag: str, suffix: str) -> str:
         "base": "base/announce",
         "share": f"share/{IDS[1]}",
         "groupkey": f"gkey/{IDS[1]}",
+        "nack": f"nack/{IDS[1]}",
         "member": f"member/{suffix}",
         "aggregate": "aggregate",
         "graph": "graph",

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import itertools
 from collections import deque
 
 import numpy as np
@@ -17,10 +16,22 @@ from mpccsas.events import Advice, Phase, RoundFailed
 from mpccsas.fakelink import FakeLink, make_keyrings
 from mpccsas.graph import Digraph
 from mpccsas.grid import SpeedGrid
-from mpccsas.messages import Abort, Aggregate, Announce, Arithmetic, GroupKey, MaskMode, Result, Share, Vector
+from mpccsas.messages import (
+    Abort,
+    Aggregate,
+    Announce,
+    Arithmetic,
+    GroupKey,
+    Kind,
+    MaskMode,
+    Nack,
+    Result,
+    Share,
+    Vector,
+)
 from mpccsas.optimum import grid_optimum
 from mpccsas.sharing import numpy_source
-from mpccsas.vehicle import DummyMachine, VehicleMachine
+from mpccsas.vehicle import MAX_RESENDS, DummyMachine, VehicleMachine
 
 SECRET = bytes(range(32))
 
@@ -151,7 +162,10 @@ def test_deadlines_abort_on_both_sides() -> None:
     [announce] = base.start_round(["a", "b"], Digraph.ring(["a", "b"]), 10.0)
     assert isinstance(announce, Announce)
     parts["a"].handle(announce, 10.0, "base")
-    assert parts["a"].tick(10.5) == []
+    assert parts["a"].tick(10.05) == []
+    # Half way to the deadline a still waits for b's share: it asks b again, it does not give up.
+    [nack] = parts["a"].tick(10.5)
+    assert isinstance(nack, Nack) and (nack.sender, nack.recipient) == ("a", "b")
     assert isinstance(parts["a"].tick(11.5)[0], RoundFailed) and parts["a"].phase is Phase.ABORTED
     assert base.tick(10.5) == []
     failed = base.tick(11.01)
@@ -281,31 +295,95 @@ def test_base_phase_message_matrix(phase: Phase, kind: str) -> None:
 
 
 class LossyQueue(deque):  # type: ignore[type-arg]
-    """Loses the n-th message posted."""
+    """Loses the n-th message posted (and remembers what it was)."""
 
     def __init__(self, lose: int) -> None:
         super().__init__()
         self.lose, self.posted = lose, 0
+        self.lost: bytes | None = None
 
-    def append(self, item: object) -> None:
+    def append(self, item: tuple[str, bytes]) -> None:
         self.posted += 1
         if self.posted != self.lose + 1:
             super().append(item)
+        else:
+            self.lost = item[1]
 
 
-def test_a_round_never_yields_a_wrong_answer_under_message_loss() -> None:
-    """Drop any one message: the round must fail (abort/timeout), never advise wrongly."""
+@pytest.mark.parametrize("mask", [MaskMode.AFFINE, MaskMode.GROUP])
+def test_a_round_never_yields_a_wrong_answer_under_message_loss(mask: MaskMode) -> None:
+    """Drop any one message: a lost share or group key is nacked and resent, so the round
+    completes; anything else lost makes it abort at its deadline. Never a wrong advice."""
     fleet = [(f"{t}-1", TABLE_I[t]) for t in TABLE_I]
     ids = [v for v, _ in fleet]
     want = grid_optimum([m for _, m in fleet], SpeedGrid())[0]
-    for drop in itertools.islice(itertools.count(), 0, 40, 3):
-        link, base, _ = build(fleet, RoundParams(), seed=drop, dummy=False, shuffle=False)
-        link._queue = LossyQueue(drop)  # type: ignore[assignment]
+    recovered = 0
+    for drop in range(40):
+        link, base, _ = build(fleet, RoundParams(mask=mask), seed=drop, dummy=False, shuffle=False)
+        queue = LossyQueue(drop)
+        link._queue = queue  # type: ignore[assignment]
         outcome = link.run_round(ids, Digraph.ring(ids))
         for adv in outcome.advice.values():
             assert isinstance(adv, Advice) and adv.grid_index == want
-        if outcome.decided is None:
-            assert base.tick(100.0), "an incomplete round must abort at its deadline"
+        if queue.lost is None:
+            continue
+        kind = codec.decode_envelope(queue.lost).kind
+        if kind in (Kind.SHARE, Kind.GROUPKEY, Kind.NACK):
+            assert outcome.decided is not None, f"a lost {kind.value} must be recovered (drop {drop})"
+            assert set(outcome.advice) == set(ids)
+            recovered += 1
+        elif kind is Kind.RESULT:  # decided; the one vehicle that missed it times out
+            assert outcome.decided is not None and len(outcome.advice) == len(ids) - 1
+        else:
+            assert outcome.decided is None and outcome.failed, f"a lost {kind.value} must abort the round"
+            assert not base.in_progress()
+    assert recovered >= 6
+
+
+def test_nacks_are_bound_to_their_round_and_bounded() -> None:
+    """A nack opens only for the round and peer it was sealed for, only a peer we owe a share
+    may send one, and a peer gets at most MAX_RESENDS resends per round."""
+    fleet = [(f"{t}-1", TABLE_I[t]) for t in list(TABLE_I)[:3]]
+    ids = [v for v, _ in fleet]
+    link, base, parts = build(fleet, RoundParams(), dummy=False, shuffle=False)
+    [announce] = base.start_round(ids, Digraph.ring(ids), 0.0)
+    assert isinstance(announce, Announce)
+    a, b, c = ids  # ring a -> b -> c -> a
+    out_a = parts[a].handle(announce, 0.0, "base")
+    parts[b].handle(announce, 0.0, "base")
+    [share] = [m for m in out_a if isinstance(m, Share)]
+    [nack] = [m for m in parts[b].tick(0.3) if isinstance(m, Nack)]
+    assert nack.recipient == a
+    for _ in range(MAX_RESENDS):
+        assert parts[a].handle(nack, 0.4, b) == [share]  # the same sealed bytes again
+    with pytest.raises(RemoteProtocolError, match="too many nacks"):
+        parts[a].handle(nack, 0.4, b)
+    # c is not a's out-neighbour: a owes it nothing, whatever it seals
+    bound = Binding("nack", announce.zone, announce.round_id, c, a, codec.announce_digest(announce))
+    forged = Nack(announce.round_id, c, a, link.keyrings[c].seal(bound, b""))
+    with pytest.raises(RemoteProtocolError, match="owe nothing"):
+        parts[a].handle(forged, 0.4, c)
+    # b's nack re-addressed by the router as c's does not open
+    with pytest.raises(RemoteProtocolError):
+        parts[c].handle(Nack(nack.round_id, b, c, nack.sealed), 0.4, b)
+
+
+def test_lossy_radio_rounds_complete_and_are_right() -> None:
+    """A uniform 2 % loss on every V2V frame, 50 members, group masks: nacks recover the lost
+    frames; every round completes with the oracle's advice."""
+    ids = [f"v{i:02d}" for i in range(50)]
+    models = [list(TABLE_I.values())[i % 6] for i in range(50)]
+    fleet = list(zip(ids, models, strict=True))
+    want = grid_optimum(models, SpeedGrid())[0]
+    link, _, _ = build(fleet, RoundParams(mask=MaskMode.GROUP), seed=7, dummy=False, shuffle=False)
+    link._loss, link._loss_rng = 0.02, np.random.default_rng(3)
+    lost = 0
+    for k in range(10):
+        outcome = link.run_round(ids, Digraph.ring(ids), now=10.0 * k)
+        assert outcome.decided is not None, outcome.failed
+        assert {a.grid_index for a in outcome.advice.values()} == {want}
+        lost += sum(outcome.lost_by_kind.values())
+    assert lost > 0, "the test must actually lose frames"
 
 
 def test_capacity_is_checked_before_announcing() -> None:
