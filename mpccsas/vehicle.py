@@ -13,13 +13,16 @@ The dummy does the same with no secret of its own: it only sums what its in-neig
 
 Lost shares (a radio hop drops packets): a member still waiting for a share or the group key
 ``resend_s`` after the round began sends a :class:`Nack` to each peer that owes it one, and
-again every ``resend_s``; the peer answers with the very same sealed bytes (at most
-``MAX_RESENDS`` times per peer and round). Nothing is recomputed, so a resend reveals nothing
-and a round never mixes two versions of a share.
+again every ``resend_s`` (by default adapted to how long shares have been taking to arrive);
+the peer answers with the very same sealed bytes (at most ``MAX_RESENDS`` times per peer and
+round). Nothing is recomputed, so a resend reveals nothing and a round never mixes two
+versions of a share.
 """
 
 from __future__ import annotations
 
+import statistics
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -58,6 +61,8 @@ WAITING = (Phase.AWAITING_KEY, Phase.SHARING)
 """Phases in which a member waits for its peers' shares or key (and nacks them when late)."""
 RESEND_FRACTION = 0.125
 """Default ``resend_s`` as a fraction of the announced timeout: seven nacks fit in a round."""
+RESEND_MIN_S = 0.02
+WAIT_SAMPLES = 16
 MAX_RESENDS = 8
 """Resends a member owes one peer per round: a peer that nacks more is rejected, so a
 misbehaving member cannot make another flood the radio."""
@@ -123,6 +128,9 @@ class _Round:
     resent: dict[str, int] = field(default_factory=dict)
     nack_at: float = float("inf")
     """When we next nack the peers we still wait for."""
+    started: float = 0.0
+    nacks: int = 0
+    """Nack rounds so far (a round that needed none measures how long shares take)."""
 
 
 class ParticipantMachine:
@@ -142,6 +150,8 @@ class ParticipantMachine:
         self._round: _Round | None = None
         self._last_round_id = -1
         self._buffer: dict[tuple[int, str, str], Share | GroupKey] = {}
+        self._waits: deque[float] = deque(maxlen=WAIT_SAMPLES)
+        """How long the shares of our last rounds took to arrive (those that needed no nack)."""
 
     # ------------------------------------------------------------ introspection
     @property
@@ -193,11 +203,20 @@ class ParticipantMachine:
             return [RoundFailed(r.announce.round_id, "deadline passed")]
         if r is not None and r.phase in WAITING and now >= r.nack_at:
             r.nack_at = now + self._resend_after(r.announce)
+            r.nacks += 1
             return [self._nack(r, peer) for peer in self._owed(r)]
         return []
 
     def _resend_after(self, a: Announce) -> float:
-        return self.resend_s if self.resend_s is not None else a.timeout_s * RESEND_FRACTION
+        """``resend_s`` if set; else three times the median of how long our recent rounds'
+        shares took to arrive (a radio that loses frames is rarely slow: waiting three typical
+        round trips tells a loss from a late peer), within [RESEND_MIN_S, timeout / 8]."""
+        if self.resend_s is not None:
+            return self.resend_s
+        cap = a.timeout_s * RESEND_FRACTION
+        if len(self._waits) < 3:
+            return cap
+        return min(max(3.0 * statistics.median(self._waits), RESEND_MIN_S), cap)
 
     def _owed(self, r: _Round) -> list[str]:
         """Who still owes us a share (or, while we wait for it, the group key)."""
@@ -236,6 +255,7 @@ class ParticipantMachine:
                 out.append(Refused(a.round_id, refusal))
             return out
         self._round = _Round(a, Phase.SHARING, now + a.timeout_s, frozenset(a.in_of(self.node_id)), digest)
+        self._round.started = now
         self._round.nack_at = now + self._resend_after(a)
         out.extend(self._start(self._round))
         for key in sorted(k for k in self._buffer if k[0] == a.round_id):
@@ -244,7 +264,7 @@ class ParticipantMachine:
                 out.extend(self.handle(share, now))
             except MpccsasError as exc:
                 out.append(Rejected(share.round_id, share.sender, str(exc)))
-        out.extend(self._maybe_aggregate(self._round))
+        out.extend(self._maybe_aggregate(self._round, now))
         return out
 
     def _on_share(self, s: Share, now: float) -> list[Output]:
@@ -267,7 +287,7 @@ class ParticipantMachine:
         r.received[s.sender] = s.sealed
         r.vectors[s.sender] = vec.array()
         accepted = [Accepted(s.round_id, "share", s.sender, tuple(vec.array().tolist()))] if self.transcript else []
-        return [*accepted, *self._maybe_aggregate(r)]
+        return [*accepted, *self._maybe_aggregate(r, now)]
 
     def _on_group_key(self, g: GroupKey, now: float) -> list[Output]:
         r = self._current()
@@ -285,9 +305,9 @@ class ParticipantMachine:
             raise self._error("group key of the wrong length", g)
         r.key_from = g.sealed
         accepted = [Accepted(g.round_id, "groupkey", g.sender, tuple(key))] if self.transcript else []
-        return [*accepted, *self._take_key(r, key)]
+        return [*accepted, *self._take_key(r, key, now)]
 
-    def _take_key(self, r: _Round, key: bytes) -> list[Output]:
+    def _take_key(self, r: _Round, key: bytes, now: float) -> list[Output]:
         raise self._error("this node takes no group key")
 
     def _on_nack(self, n: Nack, now: float) -> list[Output]:
@@ -395,9 +415,11 @@ class ParticipantMachine:
         for key in [k for k in self._buffer if k[0] < round_id]:
             del self._buffer[key]
 
-    def _maybe_aggregate(self, r: _Round) -> list[Output]:
+    def _maybe_aggregate(self, r: _Round, now: float) -> list[Output]:
         if r.phase is not Phase.SHARING or set(r.vectors) != r.expected:
             return []
+        if r.expected and r.nacks == 0:
+            self._waits.append(now - r.started)
         a = r.announce
         parts = [r.vectors[s] for s in sorted(r.vectors)]
         if r.kept is not None:
@@ -511,11 +533,11 @@ class VehicleMachine(ParticipantMachine):
                 out.append(gk)
         return [*out, *self._share(r, key)]
 
-    def _take_key(self, r: _Round, key: bytes) -> list[Output]:
+    def _take_key(self, r: _Round, key: bytes, now: float) -> list[Output]:
         if r.phase is not Phase.AWAITING_KEY:
             raise self._error("group key after this node already shared", None, leader(r.announce))
         r.phase = Phase.SHARING
-        return [*self._share(r, key), *self._maybe_aggregate(r)]
+        return [*self._share(r, key), *self._maybe_aggregate(r, now)]
 
     def _share(self, r: _Round, key: bytes | None) -> list[Output]:
         """Mask our cost, split it into deg+ + 1 shares, keep one, seal one to each out-neighbour."""

@@ -68,8 +68,11 @@ def measure_floor(endpoint: str, n: int, *, express: bool, reps: int, warmup: in
     return {**result.to_json(), "express": express}
 
 
-def zone_toml(zone_id: str, n: int, period_s: float) -> str:
-    """A zone of N Table I vehicles cycling R004..R019, ring, M=100 on [5, 140], g(x) = 2x + 10."""
+def zone_toml(zone_id: str, n: int, period_s: float, *, mask: str = "affine", out_degree: int = 0) -> str:
+    """A zone of N Table I vehicles cycling R004..R019, M=100 on [5, 140]: a ring with the
+    paper's g(x) = 2x + 10 (``mask`` affine), or with ``mask`` group a random graph of
+    ``out_degree`` shares per vehicle (``out_degree`` 0: a ring)."""
+    affine = mask == "affine"
     per_type = [n // len(PAPER_TYPES) + (1 if i < n % len(PAPER_TYPES) else 0) for i in range(len(PAPER_TYPES))]
     lines = [
         f"# written by mpccsas bench: {n} vehicles",
@@ -83,15 +86,15 @@ def zone_toml(zone_id: str, n: int, period_s: float) -> str:
         "lo_kmh = 5.0",
         "hi_kmh = 140.0",
         'arithmetic = "ring"',
-        'mask = "affine"',
-        "mapping = [2.0, 10.0]",
+        f'mask = "{mask}"',
+        *(["mapping = [2.0, 10.0]"] if affine else []),
         "frac_bits = 16",
         "",
         "[graph]",
-        'topology = "ring"',
+        *(['topology = "random-out"', f"out_degree = {out_degree}"] if out_degree else ['topology = "ring"']),
         "",
         "[policy]",
-        'masks = ["affine"]',
+        f'masks = ["{mask}"]',
         f"min_members = {min(n, 3)}",
     ]
     for model, count in zip(PAPER_TYPES, per_type, strict=True):
@@ -110,6 +113,8 @@ def measure_rounds(
     period_s: float,
     workdir: Path,
     log_level: str = "WARNING",
+    v2v_loss: float = 0.0,
+    zone_text: str | None = None,
 ) -> dict[str, Any]:
     """Round latency of a static fleet of N vehicle processes with the publishers' express flag.
 
@@ -118,7 +123,9 @@ def measure_rounds(
     equal to the grid oracle: must be 0), ``overlapped_rounds`` (see :func:`_overlapped`), the
     round-latency stats (``p50_ms`` ...) and ``samples_ms``, ``decide`` (stats to the base
     station's decision), ``startup_s`` (processes ready), ``wire_bytes_per_share`` (as the
-    observer saw them), ``advised_speed_kmh``, ``period_s`` and ``wall_s``.
+    observer saw them), ``advised_speed_kmh``, ``period_s``, ``wall_s`` and ``v2v`` (the
+    nodes' radio counters: frames lost to ``v2v_loss``, nacks, resends).
+    ``zone_text``: the zone TOML (default :func:`zone_toml` of N).
 
     Raises:
         BenchError: if a node does not start or the rounds do not complete in time.
@@ -126,10 +133,10 @@ def measure_rounds(
     workdir.mkdir(parents=True, exist_ok=True)
     config_path = workdir / "zone.toml"
     zone_id = f"bench-n{n}-{'express' if express else 'batched'}"
-    config_path.write_text(zone_toml(zone_id, n, period_s))
+    config_path.write_text(zone_text if zone_text is not None else zone_toml(zone_id, n, period_s))
     zone = load_zone(config_path)
     env = {EXPRESS_ENV: "1" if express else "0"}
-    fleet = Fleet(zone, config_path, [endpoint], workdir, period_s, log_level, env=env)
+    fleet = Fleet(zone, config_path, [endpoint], workdir, period_s, log_level, env=env, v2v_loss=v2v_loss)
     timeout = 120.0 + (rounds + warmup) * (period_s + ROUND_TIMEOUT_S)
     t0 = time.monotonic()
     try:
@@ -153,6 +160,10 @@ def measure_rounds(
         assert report is not None  # collect only returns reported rounds
         decide.append((report["t_end"] - report["t_announce"]) * 1e3)
     share_msgs = sum(r["messages"]["shares"] for r in ok)
+    v2v: dict[str, int] = {}
+    for stats in fleet.node_stats().values():
+        for key, count in stats.get("traffic", {}).items():
+            v2v[key] = v2v.get(key, 0) + count
     return {
         "n": n,
         "express": express,
@@ -168,6 +179,7 @@ def measure_rounds(
         "advised_speed_kmh": ok[-1]["advised_speed_kmh"],
         "period_s": period_s,
         "wall_s": time.monotonic() - t0,
+        "v2v": dict(sorted(v2v.items())),
     }
 
 

@@ -43,8 +43,10 @@ from typing import Any, TypeVar
 
 from mpccsas.errors import ConfigError, MpccsasError
 from nodes.bench import fleet as bench_fleet
+from nodes.bench import loss as bench_loss
 from nodes.bench import micro as bench_micro
 from nodes.bench import report as bench_report
+from nodes.bench import soak as bench_soak
 from nodes.bench.fanout import BenchError
 from nodes.launch.procs import ProcError, RouterStartError, embedded_router
 from nodes.net import lifecycle
@@ -76,6 +78,14 @@ class Settings:
     op_repeats: int
     quick: bool
     log_level: str
+    loss_n: int = 50
+    loss_ps: tuple[float, ...] = (0.0, 0.01, 0.02, 0.05)
+    loss_rounds: int = 100
+    soak: bool = False
+    soak_config: Path = Path("configs/paper_case3.toml")
+    soak_rounds: int = 1000
+    soak_kill_every_s: float = 2.0
+    soak_period_s: float | None = None
 
 
 # name: (default, quick default)
@@ -91,6 +101,9 @@ _DEFAULTS: dict[str, tuple[Any, Any]] = {
     "floor_warmup": (20, 10),
     "mpc_rounds": (20, 5),
     "op_repeats": (5, 3),
+    "loss_n": (50, 6),
+    "loss_p": ((0.0, 0.01, 0.02, 0.05), (0.0, 0.05)),
+    "loss_rounds": (100, 10),
 }
 
 
@@ -119,6 +132,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--floor-warmup", type=int, help=f"unmeasured fan-out rounds per N ({d['floor_warmup']})")
     parser.add_argument("--mpc-rounds", type=int, help=f"timed fake-link rounds per N ({d['mpc_rounds']})")
     parser.add_argument("--op-repeats", type=int, help=f"timed batches per operation ({d['op_repeats']})")
+    parser.add_argument("--loss-n", type=int, help=f"fleet size of the lossy-radio section ({d['loss_n']})")
+    parser.add_argument("--loss-p", type=float, nargs="+", help=f"V2V loss rates of that section ({d['loss_p']})")
+    parser.add_argument("--loss-rounds", type=int, help=f"rounds per loss rate ({d['loss_rounds']})")
+    parser.add_argument(
+        "--soak",
+        action="store_true",
+        help="run only the soak: --soak-rounds rounds of --soak-config while a random vehicle is SIGKILLed "
+        "every --soak-kill-every seconds and restarted (bench.json soak: wrong rounds, kills, memory)",
+    )
+    parser.add_argument("--soak-config", type=Path, default=Path("configs/paper_case3.toml"),
+                        help="the soak's fleet TOML (default configs/paper_case3.toml)")  # fmt: skip
+    parser.add_argument("--soak-rounds", type=int, default=1000, help="the soak's ok rounds (default 1000)")
+    parser.add_argument("--soak-kill-every", type=float, default=2.0, help="seconds between kills (default 2)")
+    parser.add_argument("--soak-period", type=float, default=None, help="seconds between rounds (default: config)")
     parser.add_argument("--log-level", default="WARNING", help="log level of the bench and its nodes")
 
 
@@ -137,11 +164,20 @@ def resolve(args: argparse.Namespace) -> Settings:
             raise ConfigError(f"--{key.replace('_', '-')}: must be >= 0, got {v[key]}")
     if v["period"] is not None and not v["period"] > 0:
         raise ConfigError(f"--period: must be > 0, got {v['period']}")
+    if args.soak_rounds < 100 or not args.soak_kill_every > 0 or not (args.soak_period or 1.0) > 0:
+        raise ConfigError(
+            "--soak-rounds must be >= 100 (memory is sampled at round 100), --soak-kill-every and --soak-period > 0"
+        )
+    if v["loss_n"] < 3 or v["loss_rounds"] < 1 or any(not 0.0 <= x < 1.0 for x in v["loss_p"]):
+        raise ConfigError("--loss-n must be >= 3 (the vehicles' policy), --loss-rounds >= 1, --loss-p in [0, 1)")
     return Settings(
         out=args.out, ns=tuple(v["n"]), express_ns=tuple(v["express_n"]), mpc_ns=tuple(v["mpc_n"]),
         rounds=v["rounds"], warmup_rounds=v["warmup_rounds"], period_s=v["period"], express_reps=v["express_reps"],
         floor_reps=v["floor_reps"], floor_warmup=v["floor_warmup"], mpc_rounds=v["mpc_rounds"],
         op_repeats=v["op_repeats"], quick=args.quick, log_level=args.log_level,
+        loss_n=v["loss_n"], loss_ps=tuple(v["loss_p"]), loss_rounds=v["loss_rounds"],
+        soak=args.soak, soak_config=args.soak_config, soak_rounds=args.soak_rounds,
+        soak_kill_every_s=args.soak_kill_every, soak_period_s=args.soak_period,
     )  # fmt: skip
 
 
@@ -252,9 +288,16 @@ def run(args: argparse.Namespace) -> int:
     doc: dict[str, Any] = {"bench": "mpccsas", "host": host_info(), "config": _config(settings)}
     try:
         run_.step(f"starting a router (work folder {run_.work})")
+        if settings.soak:
+            return _soak(run_, doc)
         with embedded_router(run_.work) as (endpoint, _router):
             doc["router_endpoint"] = endpoint
             doc["fanout_vs_round"], doc["express"] = run_.networked(endpoint)
+            s = settings
+            doc["loss"] = bench_loss.measure(
+                endpoint, s.loss_n, s.loss_ps, rounds=s.loss_rounds, period_s=max(PERIOD_MIN_S, 0.01 * s.loss_n),
+                workdir=run_.work, log_level=s.log_level, attempt=run_.attempt, step=run_.step,
+            )  # fmt: skip
         run_.step("router stopped; in-process sections")
         with console.status("MPC-CSAS vs DP-CSAS") as status:
             compare = functools.partial(
@@ -287,11 +330,36 @@ def run(args: argparse.Namespace) -> int:
     return 1 if run_.errors else 0
 
 
+def _soak(run_: _Run, doc: dict[str, Any]) -> int:
+    s = run_.s
+    if not s.soak_config.is_file():
+        raise ConfigError(f"--soak-config: {s.soak_config} is not a file")
+    run_.step(f"soak: {s.soak_rounds} ok rounds of {s.soak_config}, a vehicle killed every {s.soak_kill_every_s:g} s")
+    with embedded_router(run_.work) as (endpoint, router):
+        measure = functools.partial(
+            bench_soak.soak, endpoint, router.pid, s.soak_config, rounds=s.soak_rounds, memory_at=100,
+            kill_every_s=s.soak_kill_every_s, workdir=run_.work / "soak", log_level=s.log_level,
+            period_s=s.soak_period_s,
+        )  # fmt: skip
+        doc["soak"] = run_.attempt("soak", measure)
+    doc["errors"], doc["wall_s"] = run_.errors, time.monotonic() - run_.t0
+    write_json(s.out / "bench.json", doc)
+    got = doc["soak"]
+    if got is not None:
+        console.print(
+            f"soak: {got['ok']} ok / {got['aborted']} aborted rounds, {got['wrong']} wrong; {got['kills']} kills, "
+            f"{got['restarts']} restarts; RSS growth round {got['memory_at']} -> end: {got['rss_growth_pct']}"
+        )
+    console.print(f"wrote {s.out / 'bench.json'} in {doc['wall_s']:.0f} s")
+    return 1 if run_.errors or (got is not None and got["wrong"]) else 0
+
+
 def _config(s: Settings) -> dict[str, Any]:
     return {
         "quick": s.quick, "ns": list(s.ns), "express_ns": list(s.express_ns), "mpc_ns": list(s.mpc_ns),
         "rounds": s.rounds, "warmup_rounds": s.warmup_rounds, "express_reps": s.express_reps,
         "period_s": s.period_s if s.period_s is not None else f"max({PERIOD_MIN_S}, {PERIOD_PER_VEHICLE_S} x N)",
         "floor_reps": s.floor_reps, "floor_warmup": s.floor_warmup, "mpc_rounds": s.mpc_rounds,
-        "op_repeats": s.op_repeats, "round_config": "ring, M=100 on [5, 140] km/h, g(x) = 2x + 10, ring arithmetic",
+        "op_repeats": s.op_repeats, "loss_n": s.loss_n, "loss_p": list(s.loss_ps), "loss_rounds": s.loss_rounds,
+        "round_config": "ring, M=100 on [5, 140] km/h, g(x) = 2x + 10, ring arithmetic",
     }  # fmt: skip

@@ -31,7 +31,7 @@ from mpccsas.messages import (
 )
 from mpccsas.optimum import grid_optimum
 from mpccsas.sharing import numpy_source
-from mpccsas.vehicle import MAX_RESENDS, DummyMachine, VehicleMachine
+from mpccsas.vehicle import MAX_RESENDS, RESEND_FRACTION, DummyMachine, VehicleMachine
 
 SECRET = bytes(range(32))
 
@@ -538,3 +538,27 @@ def test_a_member_that_keeps_its_aggregate_back_cannot_get_others_named() -> Non
         base.handle(Aggregate(a.round_id, v, Vector.of(np.zeros(8, np.uint64)), "base", ad), 0.0, v)
     assert base.tick(10.0)
     assert base.suspects() == ("c",)
+
+
+def test_the_resend_interval_follows_how_long_shares_take() -> None:
+    """Before any round the first nack waits timeout / 8; once rounds have shown that shares
+    arrive at once, a lost one is nacked after RESEND_MIN_S, not after timeout / 8."""
+    fleet = [(f"{t}-1", TABLE_I[t]) for t in TABLE_I]
+    ids = [v for v, _ in fleet]
+    params = RoundParams(timeout_s=2.0)
+    link, _, _ = build(fleet, params, dummy=False, shuffle=False)
+    link._loss, link._loss_rng = 0.3, np.random.default_rng(1)
+    first = link.run_round(ids, Digraph.ring(ids), now=0.0)
+    assert first.decided is not None and sum(first.lost_by_kind.values()) > 0
+    assert first.ended_at >= 2.0 * RESEND_FRACTION  # the first nack waited the cap
+    link._loss = 0.0
+    for k in range(3):
+        assert link.run_round(ids, Digraph.ring(ids), now=10.0 + k).decided is not None
+    link._loss = 0.3
+    start, lost = 20.0, 0
+    for k in range(5):
+        outcome = link.run_round(ids, Digraph.ring(ids), now=start + k)
+        assert outcome.decided is not None
+        lost += sum(outcome.lost_by_kind.values())
+        assert outcome.ended_at - (start + k) < 2.0 * RESEND_FRACTION
+    assert lost > 0
