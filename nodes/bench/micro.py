@@ -31,9 +31,11 @@ from mpccsas.experiments import BASE_ID, paper_fleet
 from mpccsas.fakelink import FakeLink, RoundOutcome, make_keyrings
 from mpccsas.graph import Digraph
 from mpccsas.grid import SpeedGrid
-from mpccsas.messages import Aggregate, Announce, Message, Result, Share, Vector
+from mpccsas.messages import Aggregate, Announce, MaskMode, Message, Result, Share, Vector
 from mpccsas.sharing import numpy_source
 from mpccsas.vehicle import VehicleMachine
+from nodes.net.zone_config import GraphConfig
+from nodes.roles.topology import build_graph
 
 PAPER_TYPE_COUNT = 6
 MAPPING = (2.0, 10.0)
@@ -345,3 +347,46 @@ def _vehicle_path(n: int) -> list[str]:
     """The operations one ring member performs in a round of N (see :func:`crypto_codec`)."""
     return [f"unpack_announce_n{n}", f"vehicle_handle_announce_n{n}", "pack_share", "unpack_share",
             "unseal", "decode_vector", "pack_aggregate", f"unpack_result_n{n}"]  # fmt: skip
+
+
+def scale(
+    ns: Sequence[int], *, out_degree: int = 3, m: int = 100, rounds: int = 3,
+    progress: Callable[[str], None] = lambda _: None,
+) -> list[dict[str, Any]]:  # fmt: skip
+    """How a round's cost grows with the zone: fake-link rounds of N Table I vehicles, group
+    masks, a random graph of ``out_degree`` shares per vehicle, M = ``m``, every signature and
+    seal included (one process: the sum of what N vehicles and the base station compute).
+
+    Per N: ``round_s`` (median of ``rounds`` rounds after a first one that pays the one-off key
+    agreements), ``first_round_s``, ``bytes_per_vehicle`` (what one vehicle receives in a
+    round, on average: announce, result, its shares and group key) and those bytes by kind.
+
+    Raises:
+        RuntimeError: if a round does not complete with one agreed speed.
+    """
+    entries = []
+    for n in ns:
+        progress(f"fake-link round of {n} vehicles")
+        fleet = paper_vehicles(n)
+        ids = [v for v, _ in fleet]
+        rng = np.random.default_rng(SEED)
+        keyrings = make_keyrings([*ids, BASE_ID], rng)
+        draw = numpy_source(rng)
+        machines = {v: VehicleMachine(v, BASE_ID, model, keyrings[v], draw) for v, model in fleet}
+        params = dataclasses.replace(_params(m), mask=MaskMode.GROUP)
+        link = FakeLink(BaseStationMachine(BASE_ID, params), keyrings, dict(machines))
+        graph = build_graph(sorted(ids), GraphConfig("random-out", out_degree, SEED), 1, None)
+        times: list[float] = []
+        outcome = RoundOutcome()
+        for k in range(rounds + 1):
+            t0 = time.perf_counter()
+            outcome = link.run_round(ids, graph, now=10.0 * k)
+            times.append(time.perf_counter() - t0)
+            _complete(outcome, n)
+        received = {k: v for k, v in outcome.bytes_by_kind.items() if k != "aggregate"}
+        entries.append({
+            "n": n, "out_degree": out_degree, "M": m, "round_s": statistics.median(times[1:]),
+            "first_round_s": times[0], "bytes_per_vehicle": sum(received.values()) / n,
+            "bytes_per_vehicle_by_kind": {k: v / n for k, v in sorted(received.items())},
+        })  # fmt: skip
+    return entries

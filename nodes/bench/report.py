@@ -156,3 +156,9 @@ def summary(doc: dict[str, Any]) -> None:
     if doc.get("mpc_vs_dpcsas") is not None:
         console.print(_mpc(doc))
     console.print(_bytes_and_ops(doc))
+    for e in doc.get("scale") or []:
+        console.print(f"scale: N={e['n']} fake-link round {e['round_s']:.3f} s, "
+                      f"{e['bytes_per_vehicle']:.0f} B received per vehicle")  # fmt: skip
+    for e in doc.get("loss") or []:
+        console.print(f"loss p={e['p']:g} N={e['n']}: {e['complete_pct']}% of {e['rounds']} rounds complete, "
+                      f"{e['wrong']} wrong, p50 {e['p50_ms']:.0f} ms, {e['lost_frames']} frames lost")  # fmt: skip

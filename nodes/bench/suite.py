@@ -81,6 +81,7 @@ class Settings:
     loss_n: int = 50
     loss_ps: tuple[float, ...] = (0.0, 0.01, 0.02, 0.05)
     loss_rounds: int = 100
+    scale_ns: tuple[int, ...] = (10, 100, 1000)
     soak: bool = False
     soak_config: Path = Path("configs/paper_case3.toml")
     soak_rounds: int = 1000
@@ -104,6 +105,7 @@ _DEFAULTS: dict[str, tuple[Any, Any]] = {
     "loss_n": (50, 6),
     "loss_p": ((0.0, 0.01, 0.02, 0.05), (0.0, 0.05)),
     "loss_rounds": (100, 10),
+    "scale_n": ((10, 100, 1000), (10, 100)),
 }
 
 
@@ -136,6 +138,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--loss-p", type=float, nargs="+", help=f"V2V loss rates of that section ({d['loss_p']})")
     parser.add_argument("--loss-rounds", type=int, help=f"rounds per loss rate ({d['loss_rounds']})")
     parser.add_argument(
+        "--scale-n", type=int, nargs="+", help=f"zone sizes of the fake-link scale section ({d['scale_n']})"
+    )
+    parser.add_argument(
         "--soak",
         action="store_true",
         help="run only the soak: --soak-rounds rounds of --soak-config while a random vehicle is SIGKILLed "
@@ -153,7 +158,7 @@ def resolve(args: argparse.Namespace) -> Settings:
     """Apply the quick or full defaults to unset options and validate them (ConfigError)."""
     pick = 1 if args.quick else 0
     v = {k: getattr(args, k) if getattr(args, k) is not None else d[pick] for k, d in _DEFAULTS.items()}
-    for key in ("n", "express_n", "mpc_n"):
+    for key in ("n", "express_n", "mpc_n", "scale_n"):
         if any(x < 2 for x in v[key]):
             raise ConfigError(f"--{key.replace('_', '-')}: fleet sizes must be >= 2, got {v[key]}")
     for key in ("rounds", "floor_reps", "mpc_rounds", "op_repeats", "express_reps"):
@@ -175,7 +180,7 @@ def resolve(args: argparse.Namespace) -> Settings:
         rounds=v["rounds"], warmup_rounds=v["warmup_rounds"], period_s=v["period"], express_reps=v["express_reps"],
         floor_reps=v["floor_reps"], floor_warmup=v["floor_warmup"], mpc_rounds=v["mpc_rounds"],
         op_repeats=v["op_repeats"], quick=args.quick, log_level=args.log_level,
-        loss_n=v["loss_n"], loss_ps=tuple(v["loss_p"]), loss_rounds=v["loss_rounds"],
+        loss_n=v["loss_n"], loss_ps=tuple(v["loss_p"]), loss_rounds=v["loss_rounds"], scale_ns=tuple(v["scale_n"]),
         soak=args.soak, soak_config=args.soak_config, soak_rounds=args.soak_rounds,
         soak_kill_every_s=args.soak_kill_every, soak_period_s=args.soak_period,
     )  # fmt: skip
@@ -306,6 +311,9 @@ def run(args: argparse.Namespace) -> int:
             doc["mpc_vs_dpcsas"] = run_.attempt("mpc_vs_dpcsas", compare)
         if doc["mpc_vs_dpcsas"] is not None:
             bench_report.network_estimates(doc["mpc_vs_dpcsas"], doc["fanout_vs_round"])
+        with console.status("fake-link rounds by zone size") as status:
+            scaled = functools.partial(bench_micro.scale, settings.scale_ns, progress=status.update)
+            doc["scale"] = run_.attempt("scale", scaled)
         run_.step("bytes on the wire, per-operation costs")
         doc["bytes"] = bench_micro.wire_bytes()
         with console.status("per-operation costs"):
@@ -360,6 +368,7 @@ def _config(s: Settings) -> dict[str, Any]:
         "rounds": s.rounds, "warmup_rounds": s.warmup_rounds, "express_reps": s.express_reps,
         "period_s": s.period_s if s.period_s is not None else f"max({PERIOD_MIN_S}, {PERIOD_PER_VEHICLE_S} x N)",
         "floor_reps": s.floor_reps, "floor_warmup": s.floor_warmup, "mpc_rounds": s.mpc_rounds,
-        "op_repeats": s.op_repeats, "loss_n": s.loss_n, "loss_p": list(s.loss_ps), "loss_rounds": s.loss_rounds,
+        "op_repeats": s.op_repeats, "scale_ns": list(s.scale_ns),
+        "loss_n": s.loss_n, "loss_p": list(s.loss_ps), "loss_rounds": s.loss_rounds,
         "round_config": "ring, M=100 on [5, 140] km/h, g(x) = 2x + 10, ring arithmetic",
     }  # fmt: skip

@@ -19,7 +19,7 @@ from tests.integration.procs import ProcSet, python_argv
 pytestmark = pytest.mark.integration
 
 BENCH_EXIT_S = 240.0
-SECTIONS = ("fanout_vs_round", "express", "mpc_vs_dpcsas", "bytes", "crypto_codec", "host")
+SECTIONS = ("fanout_vs_round", "express", "mpc_vs_dpcsas", "bytes", "crypto_codec", "host", "scale", "loss")
 
 
 def live_pids_mentioning(text: str) -> list[int]:
@@ -76,6 +76,14 @@ def test_quick_bench_writes_every_section_and_leaves_no_process(procs: ProcSet, 
     assert all(positive(s["overhead_bytes"]) and s["frame_bytes"] > s["payload_bytes"] for s in shares.values())
     assert all(positive(op["us"]) for op in doc["crypto_codec"]["ops"].values())
     assert positive(doc["host"]["cpus"])
+
+    scale = {e["n"]: e for e in doc["scale"]}
+    assert set(scale) == {10, 100} and all(positive(e["round_s"]) for e in scale.values())
+    # one vehicle's shares, announce and result; the broadcasts grow with N
+    assert 3 * 8 * 100 < scale[10]["bytes_per_vehicle"] < scale[100]["bytes_per_vehicle"]
+    loss = {e["p"]: e for e in doc["loss"]}
+    assert set(loss) == {0.0, 0.05} and all(e["wrong"] == 0 and e["n"] == 6 for e in loss.values())
+    assert loss[0.0]["lost_frames"] == 0 and loss[0.05]["complete_pct"] >= 80.0, loss
 
     # Every child had the router's endpoint (router, responders, nodes) or the output folder
     # (the nodes' --key files) in its command line; none may outlive the bench.
