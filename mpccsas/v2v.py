@@ -96,6 +96,23 @@ def v2v_graph(ids: Sequence[str], positions: npt.ArrayLike, ranges: npt.ArrayLik
     return {sorted_ids[i]: tuple(cols[starts[i] : ends[i]]) for i in range(n)}
 
 
+def packet_error_rates(
+    graph: Graph, x_m: Mapping[str, float], curve: Sequence[tuple[float, float]]
+) -> dict[str, list[float]]:
+    """For each sender, the packet error rate towards each of its out-neighbours (in
+    ``graph``'s order), from the distance between them along the road and ``curve``'s
+    (metres, rate) points (linear in between, flat beyond the ends). Empty ``curve``: {}."""
+    if not curve:
+        return {}
+    xs = np.asarray([d for d, _ in curve], dtype=np.float64)
+    ps = np.asarray([p for _, p in curve], dtype=np.float64)
+    out: dict[str, list[float]] = {}
+    for v, targets in graph.items():
+        dist = np.abs(np.asarray([x_m[t] for t in targets], dtype=np.float64) - x_m[v])
+        out[v] = np.interp(dist, xs, ps).tolist() if targets else []
+    return out
+
+
 def zone_members(
     ids: Sequence[str],
     x_positions: npt.ArrayLike,

@@ -170,6 +170,7 @@ def run(args: argparse.Namespace) -> int:
         wall_s=time.monotonic() - t0,
     )  # fmt: skip
     report["events"] = fleet.events
+    report["v2v"] = fleet.traffic()
     write_json(out / "report.json", report)
     plots = draw_plots(report, baseline, advised, out)
     _print_summary(report, out, plots)
@@ -212,4 +213,8 @@ def _print_summary(report: dict[str, Any], out: Path, plots: list[Path]) -> None
         f"{100 * acc['mean_cost_accuracy']:.3f}% min {100 * acc['min_cost_accuracy']:.3f}%; "
         f"vehicles checked in {report['vehicles']['checked_in']}, max members {report['vehicles']['max_members']}"
     )
+    v2v = report.get("v2v", {})
+    lost = sum(n for k, n in v2v.items() if k.startswith("v2v_lost_"))
+    console.print(f"radio: {lost} V2V frames lost (configs' v2v.per), {v2v.get('nacks_sent', 0)} nacks, "
+                  f"{v2v.get('resent', 0)} resent")  # fmt: skip
     console.print(f"wrote {out / 'report.json'} and {len(plots)} plots in {report['wall_s']:.0f} s")

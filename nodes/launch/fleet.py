@@ -258,6 +258,14 @@ class Fleet:
                         break
         return stats
 
+    def traffic(self) -> dict[str, int]:
+        """The stopped nodes' radio counters summed (frames the emulated radio lost, nacks,
+        resends): fleet.json's and report.json's ``v2v``."""
+        total: Counter[str] = Counter()
+        for stats in self.node_stats().values():
+            total.update(stats.get("traffic", {}))
+        return dict(sorted(total.items()))
+
     def observer_keys(self) -> keyfiles.NodeKeys:
         return keyfiles.load(self.provisioner.issue(OBSERVER_ID, "observer"))
 
@@ -371,11 +379,7 @@ def run(args: argparse.Namespace) -> int:
         return 130
     finally:
         fleet.stop()
-    node_stats = fleet.node_stats()
-    by_node = {name: stats.get("rejected", {}) for name, stats in node_stats.items()}
-    v2v: Counter[str] = Counter()
-    for stats in node_stats.values():
-        v2v.update(stats.get("traffic", {}))
+    by_node = {name: stats.get("rejected", {}) for name, stats in fleet.node_stats().items()}
     by_node["launcher"] = dict(observer.rejected)
     rejected: Counter[str] = Counter()
     for counts in by_node.values():
@@ -386,7 +390,7 @@ def run(args: argparse.Namespace) -> int:
         "observer_rejected": dict(observer.rejected), "wall_s": time.monotonic() - t0,
         "rejected": dict(sorted(rejected.items())), "rejected_by_node": by_node, "alive_at_end": alive,
         "events": fleet.events, "restarts": dict(fleet.restarts), "error": failure or None,
-        "v2v": {"loss": args.v2v_loss, **dict(sorted(v2v.items()))},
+        "v2v": {"loss": args.v2v_loss, **fleet.traffic()},
     }  # fmt: skip
     write_json(args.out / "fleet.json", result)
     if failure:

@@ -129,6 +129,14 @@ def check(kind: str, body: dict[str, Any]) -> None:
         for v, targets in out.items():
             if not valid_id(v) or type(targets) is not list or not all(valid_id(t) for t in targets):
                 raise CodecError("graph.out: expected a map of node id -> list of node ids")
+        per = body.get("per", {})
+        if type(per) is not dict or not all(
+            type(rates) is list
+            and len(rates) == len(out.get(v, ()))
+            and all(type(p) is float and 0.0 <= p < 1.0 for p in rates)
+            for v, rates in per.items()
+        ):
+            raise CodecError("graph.per: expected a map of node id -> one rate in [0, 1) per out-neighbour")
     if kind == "report" and not all(valid_id(m) for m in body["members"]):
         raise CodecError("report.members: expected node ids")
     if kind == "positions" and not all(valid_id(v) and type(t) is str for v, t in body["participants"].items()):

@@ -8,6 +8,7 @@ VehicleMachine, and reports the advice it adopts to its car on ``mpccsas/<zone>/
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import random
 import time
@@ -15,6 +16,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from mpccsas import codec
 from mpccsas.errors import ConfigError, MpccsasError
 from mpccsas.events import Accepted, Advice, Clipped, Output, Refused, Rejected, RoundFailed
 from mpccsas.messages import MESSAGE_TYPES, Abort, Announce, GroupKey, MaskMode, Message, Nack, Result, Share
@@ -99,12 +101,24 @@ class ParticipantNode:
         self.shares_put: dict[int, tuple[int, int]] = {}  # round -> (shares, bytes) we put
         self.radio: RadioTruth | None = None
         self.v2v_loss = 0.0
+        self.per_from: dict[str, float] = {}
+        """The emulated radio's packet error rate from each sender to us (the bridge's graph)."""
         self._loss_rng = random.Random(os.urandom(16))  # an emulated radio, not a secret
         self._held: tuple[Announce, str, float, float] | None = None
         """An announce waiting for the bridge graph of its epoch: (announce, sender, t_wall, until)."""
 
+    def _lost(self, item: Item) -> bool:
+        """Whether the emulated radio loses this V2V frame (``--v2v-loss``, or the bridge's
+        per-edge rate, by the sender the envelope names: unauthenticated, which an emulation
+        may take on trust)."""
+        p = self.v2v_loss
+        if self.per_from:
+            with contextlib.suppress(MpccsasError):  # not a frame at all: the runtime counts it
+                p = max(p, self.per_from.get(codec.decode_envelope(item.payload).sender, 0.0))
+        return p > 0.0 and self._loss_rng.random() < p
+
     def on_item(self, item: Item) -> None:
-        if item.tag in V2V_TAGS and self.v2v_loss and self._loss_rng.random() < self.v2v_loss:
+        if item.tag in V2V_TAGS and self._lost(item):
             self.rt.traffic.add(f"v2v_lost_{item.tag}")
             return
         if item.tag == "graph":
@@ -144,6 +158,11 @@ class ParticipantNode:
             self.rt.count("role", f"graph from {sender}, a {self.rt.roles.get(sender)} node")
             return
         self.radio.add(body["epoch"], body["out"])
+        per = body.get("per", {})
+        self.per_from = {
+            v: rates[targets.index(self.me)] for v, rates in per.items()
+            if self.me in (targets := body["out"].get(v, []))
+        }  # fmt: skip
         held = self._held
         if held is not None and self.radio.knows(held[0].epoch):
             self._held = None

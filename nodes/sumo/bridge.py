@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from mpccsas.errors import ConfigError
-from mpccsas.v2v import v2v_graph, zone_members
+from mpccsas.v2v import packet_error_rates, v2v_graph, zone_members
 from nodes.net import lifecycle, reports, topics, zconfig
 from nodes.net.keys import load
 from nodes.net.output import write_json
@@ -95,6 +95,8 @@ class Bridge:
     advice: dict[str, tuple[int, float]] = field(default_factory=dict)  # car -> (round, km/h)
     reports: dict[int, dict[str, Any]] = field(default_factory=dict)  # epoch -> last report
     in_zone_before: set[str] = field(default_factory=set)
+    per: dict[str, list[float]] = field(default_factory=dict)
+    """This step's packet error rate of each V2V edge (sender -> its out-neighbours, in order)."""
     set_latest_graph: Callable[[bytes], None] | None = None
     """Keeps the graph a vehicle that checks in mid-step can ask for (it missed the put)."""
 
@@ -106,6 +108,7 @@ class Bridge:
         index = {v: i for i, v in enumerate(state.ids)}
         xs = np.array([state.x_m[index[v]] for v in zone])
         graph = v2v_graph(zone, xs, radio_ranges(zone, self.cfg, self.seed)) if zone else {}
+        self.per = packet_error_rates(graph, dict(zip(zone, xs.tolist(), strict=True)), self.cfg.v2v.per)
         for gone in self.in_zone_before - set(zone):
             self.sim.release(gone)
             self.advice.pop(gone, None)
@@ -136,6 +139,8 @@ class Bridge:
                      "x": dict(zip(state.ids, state.x_m.tolist(), strict=True))}  # fmt: skip
         self.rt.publish_report(topics.positions(self.rt.zone), "positions", positions)
         body = {"epoch": epoch, "t": state.time_s, "members": zone, "out": {k: list(v) for k, v in graph.items()}}
+        if self.per:
+            body["per"] = self.per  # the emulated radio's loss per edge (vehicles drop frames by it)
         data = reports.pack(self.rt.keys.identity, "graph", self.rt.zone, body)
         if self.set_latest_graph is not None:
             self.set_latest_graph(data)  # before the put: whoever asks after seeing it gets it

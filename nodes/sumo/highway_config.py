@@ -8,7 +8,8 @@
   ``max_speed_kmh``, ``speed_factor_dev``, ``sigma`` (one SUMO vType and one flow each).
 - ``[participation]``: ``opt_in_rate``, ``compliance_rate`` (per-car Bernoulli draws).
 - ``[coverage]``: ``start_m``, ``end_m`` (the stretch of road the base station covers).
-- ``[v2v]``: ``range_m``, ``range_spread_m`` (radio ranges, different per car).
+- ``[v2v]``: ``range_m``, ``range_spread_m`` (radio ranges, different per car), ``per`` (the
+  packet error rate of the V2V hop against distance: ``[[metres, rate], ...]``).
 
 Other top-level tables are left to other node configs. Inside the tables above an unknown key,
 a wrong type (a bool is not a number) or a broken rule raises :class:`ConfigError` naming the
@@ -17,6 +18,7 @@ field and the rule.
 
 from __future__ import annotations
 
+import math
 import re
 import tomllib
 from collections.abc import Mapping
@@ -192,8 +194,17 @@ class V2VConfig:
 
     range_m: float = 300.0
     range_spread_m: float = 100.0
+    per: tuple[tuple[float, float], ...] = ((0.0, 0.005), (150.0, 0.01), (250.0, 0.05), (350.0, 0.15), (400.0, 0.25))
+    """Packet error rate of a V2V frame against the distance between the cars: (metres, rate)
+    points, linear in between, flat beyond the ends; empty: a lossless radio."""
 
     def __post_init__(self) -> None:
+        distances = [d for d, _ in self.per]
+        _require(
+            all(math.isfinite(d) and d >= 0.0 for d in distances) and distances == sorted(set(distances)),
+            "v2v.per", "distances must be finite, >= 0 and strictly increasing", distances,
+        )  # fmt: skip
+        _require(all(0.0 <= p < 1.0 for _, p in self.per), "v2v.per", "rates must be in [0, 1)", self.per)
         _require(0.0 < self.range_m <= 5000.0, "v2v.range_m", "must be in (0, 5000]", self.range_m)
         _require(
             0.0 <= self.range_spread_m < self.range_m,
@@ -243,7 +254,7 @@ _KEYS: dict[str, dict[str, str]] = {
     },
     "participation": {"opt_in_rate": _FLOAT, "compliance_rate": _FLOAT},
     "coverage": {"start_m": _FLOAT, "end_m": _FLOAT},
-    "v2v": {"range_m": _FLOAT, "range_spread_m": _FLOAT},
+    "v2v": {"range_m": _FLOAT, "range_spread_m": _FLOAT, "per": "curve"},
 }
 
 
@@ -260,9 +271,18 @@ def _check_table(raw: object, kind: str, where: str) -> dict[str, Any]:
             out[key] = float(value)
         elif (expected == _INT and type(value) is int) or (expected == _STR and type(value) is str):
             out[key] = value
+        elif expected == "curve" and _is_curve(value):
+            out[key] = tuple((float(d), float(p)) for d, p in value)
         else:
             raise ConfigError(f"{where}.{key} must be {expected} (got {type(value).__name__})")
     return out
+
+
+def _is_curve(value: object) -> bool:
+    """A list of [x, y] number pairs."""
+    return isinstance(value, list) and all(
+        isinstance(pt, list) and len(pt) == 2 and all(type(c) in (int, float) for c in pt) for pt in value
+    )
 
 
 def _section(data: Mapping[str, Any], name: str) -> dict[str, Any]:

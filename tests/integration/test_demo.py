@@ -78,6 +78,7 @@ end_m = 1500.0
 [v2v]
 range_m = 300.0
 range_spread_m = 100.0
+per = [[0.0, 0.05], [400.0, 0.1]]  # lossier than the default, so that the run surely loses frames
 
 [[vehicle_types]]
 id = "petrol"
@@ -259,6 +260,10 @@ def test_every_round_advises_the_grid_optimum_of_its_members(demo: DemoRun) -> N
     ok = [r for r in report["rounds_detail"] if r["status"] == "ok"]
     assert report["rounds"]["completed"] == len(ok) >= 50
     assert report["rounds"]["not_matching_grid_oracle"] == 0
+    # The emulated radio lost V2V frames by distance, and the nacks recovered them: the rounds
+    # below are complete and right all the same.
+    v2v = report["v2v"]
+    assert sum(n for k, n in v2v.items() if k.startswith("v2v_lost_")) > 0 and v2v["resent"] > 0, v2v
     for row in ok:
         ids = row["member_ids"]
         assert len(ids) == row["members"] == len(set(ids)) > 0 and set(ids) <= set(car_type), row

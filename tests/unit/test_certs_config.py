@@ -93,8 +93,12 @@ def test_graph_reports_check_epochs_and_ids() -> None:
     d.add("bridge", ident.public_key)
     good = {"epoch": 3, "out": {"a": ["b"]}, "members": ["a", "b"]}
     assert reports.unpack(reports.pack(ident, "graph", "z", good), "graph", "z", d)[1] == good
+    lossy = {**good, "per": {"a": [0.05]}}
+    assert reports.unpack(reports.pack(ident, "graph", "z", lossy), "graph", "z", d)[1] == lossy
     for bad in ({**good, "epoch": -1}, {**good, "epoch": 2**63}, {**good, "members": ["a//b"]},
-                {**good, "out": {"a": "b"}}, {**good, "out": {"*": ["b"]}}):  # fmt: skip
+                {**good, "out": {"a": "b"}}, {**good, "out": {"*": ["b"]}},
+                {**good, "per": {"a": [1.0]}}, {**good, "per": {"a": [0.1, 0.2]}}, {**good, "per": {"a": [1]}},
+                {**good, "per": ["a"]}):  # fmt: skip
         with pytest.raises(CodecError):
             reports.unpack(reports.pack(ident, "graph", "z", bad), "graph", "z", d)
 

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from mpccsas.v2v import adjacency, v2v_graph, zone_members
+from mpccsas.v2v import adjacency, packet_error_rates, v2v_graph, zone_members
 
 
 def brute_force(ids: list[str], points: list[tuple[float, float]], ranges: list[float]) -> dict[str, tuple[str, ...]]:
@@ -129,3 +129,12 @@ def test_zone_members_bad_inputs_raise() -> None:
         zone_members(["a", "a"], [1.0, 2.0], 0.0, 10.0, {})
     with pytest.raises(ValueError):
         zone_members(["a"], [float("nan")], 0.0, 10.0, {})
+
+
+def test_packet_error_rates_follow_the_curve_by_distance() -> None:
+    graph = {"a": ("b", "c"), "b": ("a",), "c": ()}
+    x = {"a": 0.0, "b": 100.0, "c": 500.0}
+    curve = [(0.0, 0.0), (200.0, 0.1), (400.0, 0.3)]
+    per = packet_error_rates(graph, x, curve)
+    assert per == {"a": [pytest.approx(0.05), pytest.approx(0.3)], "b": [pytest.approx(0.05)], "c": []}
+    assert packet_error_rates(graph, x, []) == {}
