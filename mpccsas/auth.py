@@ -28,7 +28,7 @@ import nacl.signing
 from . import binding, codec
 from .binding import Binding
 from .errors import AuthError, CodecError
-from .messages import Aggregate, GroupKey, Kind, Message, Nack, Share, kind_of
+from .messages import Aggregate, GroupKey, Kind, Message, Nack, Seat, Share, kind_of
 
 SIGNATURE_BYTES = 64
 KEY_BYTES = 32
@@ -177,7 +177,8 @@ class Keyring:
         authenticates it at a fraction of a signature's cost (it verifies N per round)."""
         body = codec.encode_body(message)
         me = self.identity.node_id
-        if isinstance(message, (Share, GroupKey, Nack)):
+        if isinstance(message, (Share, GroupKey, Nack, Seat)):
+            # sealed to its recipient, or (a seat) proved against the signed announce's roster
             return codec.encode_envelope(kind_of(message), me, body, b"")
         if isinstance(message, Aggregate):
             bound = Binding("aggregate", self.zone, message.round_id, me, message.recipient, message.announce_digest)
@@ -203,7 +204,7 @@ class Keyring:
         self.directory.get(env.sender)
         body = env.body
         bound: Binding | None = None
-        if env.kind in (Kind.SHARE, Kind.AGGREGATE, Kind.GROUPKEY, Kind.NACK):
+        if env.kind in (Kind.SHARE, Kind.AGGREGATE, Kind.GROUPKEY, Kind.NACK, Kind.SEAT):
             if env.signature:
                 raise CodecError(f"{env.kind.value}: unexpected signature")
             if env.kind is Kind.AGGREGATE:

@@ -18,12 +18,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from . import codec, ring
+from . import codec, ring, roster
 from .errors import ConfigError, LocalProtocolError, RemoteProtocolError
 from .events import Accepted, Decided, Output, Phase, RoundFailed
 from .graph import Digraph
 from .grid import SpeedGrid
-from .messages import Abort, Aggregate, Announce, AnyVec, Arithmetic, MaskMode, Message, Result, kind_of
+from .messages import Abort, Aggregate, Announce, AnyVec, Arithmetic, MaskMode, Message, Place, Result, Seat, kind_of
 from .vehicle import mask_bound
 
 
@@ -55,15 +55,70 @@ class RoundParams:
             raise ConfigError("mask group-permuted needs arithmetic ring (its tie-break is exact integer arithmetic)")
 
 
+@dataclass(frozen=True, slots=True)
+class RoundPlan:
+    """What the base station knows of a round it announced: the member set and the graph
+    (restricted to the members, with the dummy if sinks needed it). Vehicles see only their
+    seats; the base station keeps this to check aggregates and name suspects."""
+
+    announce: Announce
+    members: tuple[str, ...]
+    out: dict[str, tuple[str, ...]]
+    dummy: str | None
+
+    @property
+    def contributors(self) -> tuple[str, ...]:
+        """Everyone who sends an aggregate, in roster order: the members, then the dummy."""
+        return (*self.members, self.dummy) if self.dummy is not None else self.members
+
+    def out_of(self, node: str) -> tuple[str, ...]:
+        return self.out.get(node, ())
+
+    def in_of(self, node: str) -> tuple[str, ...]:
+        return tuple(v for v in self.contributors if node in self.out.get(v, ()))
+
+
+def seats(plan_members: tuple[str, ...], out: dict[str, tuple[str, ...]], dummy: str | None,
+          round_id: int, leader_places: bool) -> tuple[bytes, list[Seat]]:  # fmt: skip
+    """The roster root and every contributor's seat (its neighbours, the Merkle path proving
+    them, the places of its out-neighbours and of the leader; the member list for the leader)."""
+    contributors = (*plan_members, dummy) if dummy is not None else plan_members
+    ins: dict[str, list[str]] = {c: [] for c in contributors}
+    for v in contributors:
+        for t in out.get(v, ()):
+            ins[t].append(v)
+    details = {c: roster.detail(out.get(c, ()), ins[c]) for c in contributors}
+    index = {c: i for i, c in enumerate(contributors)}
+    tree = roster.Tree([roster.leaf(i, c, details[c]) for i, c in enumerate(contributors)])
+    paths = {c: tree.path(i) for c, i in index.items()}
+
+    def place(c: str) -> Place:
+        return Place(index[c], c, details[c], paths[c])
+
+    lead = plan_members[0]
+    out_seats = []
+    for c in contributors:
+        places = [place(t) for t in out.get(c, ())]
+        if leader_places and c != lead:
+            places.append(place(lead))
+        out_seats.append(Seat(round_id, c, index[c], tuple(out.get(c, ())), tuple(ins[c]), paths[c], tuple(places),
+                              plan_members if c == lead and leader_places else ()))  # fmt: skip
+    return tree.root, out_seats
+
+
 @dataclass(slots=True)
 class _Collect:
-    announce: Announce
+    plan: RoundPlan
     phase: Phase
     deadline: float
     started: float
     digest: bytes
     """codec.announce_digest of the announce: aggregates must carry it, the result does."""
     sums: dict[str, AnyVec] = field(default_factory=dict)
+
+    @property
+    def announce(self) -> Announce:
+        return self.plan.announce
 
 
 class BaseStationMachine:
@@ -85,6 +140,11 @@ class BaseStationMachine:
     @property
     def current(self) -> Announce | None:
         return None if self._round is None else self._round.announce
+
+    @property
+    def plan(self) -> RoundPlan | None:
+        """The member set and graph of the current (or last) round."""
+        return None if self._round is None else self._round.plan
 
     @property
     def next_round_id(self) -> int:
@@ -116,29 +176,34 @@ class BaseStationMachine:
             sub = sub.with_dummy(self.dummy_id)
             dummy = self.dummy_id
         p = self.params
+        out = {v: tuple(sub.out[v]) for v in names}
         try:
-            announce = self._announce(names, sub, dummy, epoch)
+            root, round_seats = seats(names, out, dummy, self._next_round, p.mask is not MaskMode.AFFINE)
+            announce = self._announce(names, root, dummy, epoch)
         except ValueError as exc:  # an epoch or member set a message cannot carry
             raise LocalProtocolError(f"cannot announce: {exc}", round_id=self._next_round, sender=None,
                                      phase=self.phase.value) from exc  # fmt: skip
         if p.arithmetic is Arithmetic.RING:
             try:
                 ring.check_capacity(ring.FixedPoint(p.frac_bits), max_abs_value=mask_bound(announce),
-                                    parties=len(announce.contributors))  # fmt: skip
+                                    parties=announce.n_contributors)  # fmt: skip
             except ConfigError as exc:
                 raise LocalProtocolError(str(exc), round_id=announce.round_id, sender=None,
                                          phase=self.phase.value) from exc  # fmt: skip
-        out: list[Output] = self._abort("superseded by a newer round") if self.in_progress() else []
+        output: list[Output] = self._abort("superseded by a newer round") if self.in_progress() else []
         self._next_round += 1
-        self._round = _Collect(announce, Phase.COLLECTING, now + p.timeout_s, now, codec.announce_digest(announce))
-        out.append(announce)
-        return out
+        plan = RoundPlan(announce, names, out, dummy)
+        self._round = _Collect(plan, Phase.COLLECTING, now + p.timeout_s, now, codec.announce_digest(announce))
+        output.append(announce)
+        output.extend(round_seats)
+        return output
 
-    def _announce(self, names: tuple[str, ...], sub: Digraph, dummy: str | None, epoch: int) -> Announce:
+    def _announce(self, names: tuple[str, ...], root: bytes, dummy: str | None, epoch: int) -> Announce:
         p = self.params
         return Announce(
-            round_id=self._next_round, zone=p.zone, base=self.base_id, members=names,
-            graph=tuple((v, sub.out[v]) for v in sub.nodes), dummy=dummy,
+            round_id=self._next_round, zone=p.zone, base=self.base_id, n_members=len(names), leader=names[0],
+            members_digest=roster.members_digest(names), roster=root,
+            n_contributors=len(names) + (dummy is not None), dummy=dummy,
             grid_lo_kmh=p.grid.lo_kmh, grid_hi_kmh=p.grid.hi_kmh, grid_m=p.grid.m,
             arithmetic=p.arithmetic, frac_bits=p.frac_bits, mask=p.mask,
             affine_a=p.affine_a, affine_b=p.affine_b, timeout_s=p.timeout_s, epoch=epoch,
@@ -167,7 +232,7 @@ class BaseStationMachine:
         if r.phase is not Phase.COLLECTING:
             raise error("aggregate after the round ended")
         a = r.announce
-        if message.sender not in a.contributors:
+        if message.sender not in r.plan.contributors:
             raise error("aggregate from a node that is not a contributor this round")
         vec = message.vector
         if vec.dtype != a.dtype or len(vec) != a.grid_m:
@@ -176,21 +241,21 @@ class BaseStationMachine:
         accepted: list[Output] = (
             [Accepted(a.round_id, "aggregate", message.sender, tuple(vec.array().tolist()))] if self.transcript else []
         )
-        if len(r.sums) < len(a.contributors):
+        if len(r.sums) < a.n_contributors:
             return accepted
         return [*accepted, *self._decide(r)]
 
     def member_left(self, member: str, now: float) -> list[Output]:
         """A member vanished: the current round cannot complete correctly, so abort it."""
         r = self._round
-        if r is not None and r.phase is Phase.COLLECTING and member in r.announce.members:
+        if r is not None and r.phase is Phase.COLLECTING and member in r.plan.members:
             return self._abort(f"member {member} left")
         return []
 
     def tick(self, now: float) -> list[Output]:
         r = self._round
         if r is not None and r.phase is Phase.COLLECTING and now > r.deadline:
-            missing = sorted(set(r.announce.contributors) - set(r.sums))
+            missing = sorted(set(r.plan.contributors) - set(r.sums))
             return self._abort(f"deadline passed; missing {', '.join(missing[:5])}")
         return []
 
@@ -215,7 +280,7 @@ class BaseStationMachine:
         r = self._round
         if r is None:
             return ()
-        a = r.announce
+        a = r.plan
         members = set(a.members)
         missing = [c for c in a.contributors if c not in r.sums]
         if not missing:
@@ -232,7 +297,7 @@ class BaseStationMachine:
 
     def missing(self) -> tuple[str, ...]:
         r = self._round
-        return () if r is None else tuple(sorted(set(r.announce.contributors) - set(r.sums)))
+        return () if r is None else tuple(sorted(set(r.plan.contributors) - set(r.sums)))
 
     @staticmethod
     def _total(r: _Collect) -> AnyVec:
@@ -253,7 +318,7 @@ class BaseStationMachine:
         values = total.view(np.int64) if a.arithmetic is Arithmetic.RING else total
         positions = tuple(int(i) for i in np.flatnonzero(values == values.min()))
         r.phase = Phase.DONE
-        return [Result(a.round_id, positions, a.members, r.digest), Decided(a.round_id, positions, a.members)]
+        return [Result(a.round_id, positions, r.digest), Decided(a.round_id, positions, r.plan.members)]
 
     def _abort(self, reason: str) -> list[Output]:
         r = self._round

@@ -4,7 +4,7 @@ Layout. Every message travels as an **envelope**, a msgpack map with exactly the
 
     {"v": int  protocol version (PROTOCOL_VERSION),
      "k": str  message kind ("announce" | "share" | "aggregate" | "result" | "abort" | "groupkey" |
-              "nack"),
+              "nack" | "seat"),
      "f": str  the sender's node id (whose key signed or sealed it),
      "b": bin  the body: a msgpack map, below,
      "s": bin  Ed25519 signature over "b" (64 bytes), or empty for messages that have one
@@ -13,14 +13,16 @@ Layout. Every message travels as an **envelope**, a msgpack map with exactly the
 
 Bodies (all keys required, no others allowed)::
 
-    announce : r:int z:str base:str mem:[str] g:{str:[str]} dummy:str|nil
+    announce : r:int z:str base:str n:int lead:str md:bin(32) ro:bin(32) nc:int dummy:str|nil
                lo:float hi:float m:int ar:str fb:int mask:str a:float b:float to:float ep:int
                cb:float
+    seat     : r:int node:str i:int out:[str] in:[str] path:[bin(32)] pl:[PLACE] mem:[str]
+    PLACE    : [i:int, node:str, detail:bin(32), path:[bin(32)]]
     share    : r:int from:str to:str sealed:bin
     groupkey : r:int from:str to:str sealed:bin   (the 32-byte group key, sealed to "to")
     nack     : r:int from:str to:str sealed:bin   (a binding header only: "resend to me")
     aggregate: r:int from:str to:str vec:VEC ad:bin(32)
-    result   : r:int idx:[int] mem:[str] ad:bin(32)
+    result   : r:int idx:[int] ad:bin(32)
     abort    : r:int why:str
     VEC      : {dt:str ("<u8" | "<f8"), n:int, d:bin (n * 8 bytes, little-endian)}
 
@@ -38,7 +40,7 @@ the peer sent.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import msgpack
@@ -49,6 +51,7 @@ from .messages import (
     DIGEST_BYTES,
     MAX_GRID,
     MAX_MEMBERS,
+    MAX_PATH,
     PROTOCOL_VERSION,
     Abort,
     Aggregate,
@@ -59,7 +62,9 @@ from .messages import (
     MaskMode,
     Message,
     Nack,
+    Place,
     Result,
+    Seat,
     Share,
     Vector,
     kind_of,
@@ -67,7 +72,7 @@ from .messages import (
 )
 
 MAX_FRAME_BYTES = 4 * 1024 * 1024
-"""No protocol frame is larger (an announce of MAX_MEMBERS with a dense graph stays below it)."""
+"""No protocol frame is larger (a seat of the complete graph over MAX_MEMBERS stays below it)."""
 MAX_STR = 256
 """Longest string anywhere in a frame: ids are at most MAX_ID_LEN, an abort reason 256."""
 MAX_VECTOR_BYTES = 8 * MAX_GRID
@@ -85,20 +90,22 @@ class Limits:
 
 
 ENVELOPE_LIMITS = Limits(max_bin_len=MAX_FRAME_BYTES, max_array_len=0, max_map_len=8)
-BODY_LIMITS = Limits(max_bin_len=MAX_VECTOR_BYTES + 1024)
+BODY_LIMITS = Limits(max_bin_len=MAX_VECTOR_BYTES + 1024, max_array_len=MAX_MEMBERS + 1)
 VECTOR_LIMITS = Limits(max_bin_len=MAX_VECTOR_BYTES, max_array_len=0, max_map_len=4)
 
 ENVELOPE_KEYS = frozenset({"v", "k", "f", "b", "s"})
 VECTOR_KEYS = frozenset({"dt", "n", "d"})
 BODY_KEYS: dict[Kind, frozenset[str]] = {
     Kind.ANNOUNCE: frozenset(
-        {"r", "z", "base", "mem", "g", "dummy", "lo", "hi", "m", "ar", "fb", "mask", "a", "b", "to", "ep", "cb"}
+        {"r", "z", "base", "n", "lead", "md", "ro", "nc", "dummy", "lo", "hi", "m", "ar", "fb", "mask"}
+        | {"a", "b", "to", "ep", "cb"}
     ),
+    Kind.SEAT: frozenset({"r", "node", "i", "out", "in", "path", "pl", "mem"}),
     Kind.SHARE: frozenset({"r", "from", "to", "sealed"}),
     Kind.GROUPKEY: frozenset({"r", "from", "to", "sealed"}),
     Kind.NACK: frozenset({"r", "from", "to", "sealed"}),
     Kind.AGGREGATE: frozenset({"r", "from", "to", "vec", "ad"}),
-    Kind.RESULT: frozenset({"r", "idx", "mem", "ad"}),
+    Kind.RESULT: frozenset({"r", "idx", "ad"}),
     Kind.ABORT: frozenset({"r", "why"}),
 }
 
@@ -176,11 +183,31 @@ def _int_list(obj: dict[str, Any], key: str, what: str) -> tuple[int, ...]:
     return tuple(value)
 
 
-def _digest_field(obj: dict[str, Any], what: str) -> bytes:
-    value = _typed(obj, "ad", bytes, what)
+def _digest_field(obj: dict[str, Any], what: str, key: str = "ad") -> bytes:
+    value = _typed(obj, key, bytes, what)
     if len(value) != DIGEST_BYTES:
-        raise CodecError(f"{what}.ad: expected {DIGEST_BYTES} bytes, got {len(value)}")
+        raise CodecError(f"{what}.{key}: expected {DIGEST_BYTES} bytes, got {len(value)}")
     return value  # type: ignore[no-any-return]
+
+
+def _digests(value: Any, what: str) -> tuple[bytes, ...]:
+    if (
+        type(value) is not list
+        or len(value) > MAX_PATH
+        or any(type(d) is not bytes or len(d) != DIGEST_BYTES for d in value)
+    ):
+        raise CodecError(f"{what}: expected at most {MAX_PATH} digests of {DIGEST_BYTES} bytes")
+    return tuple(value)
+
+
+def _place(value: Any, what: str) -> Place:
+    if type(value) is not list or len(value) != 4:
+        raise CodecError(f"{what}: expected [index, node, detail, path]")
+    index, node, detail, path = value
+    if type(index) is not int or type(node) is not str or type(detail) is not bytes:
+        raise CodecError(f"{what}: expected [int, str, bin, [bin]]")
+    place: Place = _build(Place, what, index=index, node=node, detail=detail, path=_digests(path, f"{what}.path"))
+    return place
 
 
 def _build(cls: type, what: str, **kwargs: Any) -> Any:
@@ -225,9 +252,10 @@ def encode_body(message: Message) -> bytes:
     obj: dict[str, Any]
     if isinstance(message, Announce):
         obj = {
-            "r": message.round_id, "z": message.zone, "base": message.base,
-            "mem": list(message.members), "g": {v: list(o) for v, o in message.graph},
-            "dummy": message.dummy, "lo": float(message.grid_lo_kmh), "hi": float(message.grid_hi_kmh),
+            "r": message.round_id, "z": message.zone, "base": message.base, "n": message.n_members,
+            "lead": message.leader, "md": message.members_digest, "ro": message.roster,
+            "nc": message.n_contributors, "dummy": message.dummy,
+            "lo": float(message.grid_lo_kmh), "hi": float(message.grid_hi_kmh),
             "m": message.grid_m, "ar": message.arithmetic.value, "fb": message.frac_bits,
             "mask": message.mask.value, "a": float(message.affine_a), "b": float(message.affine_b),
             "to": float(message.timeout_s), "ep": message.epoch, "cb": float(message.cost_bound),
@@ -237,9 +265,12 @@ def encode_body(message: Message) -> bytes:
     elif isinstance(message, Aggregate):
         obj = {"r": message.round_id, "from": message.sender, "to": message.recipient,
                "vec": _vector_obj(message.vector), "ad": message.announce_digest}  # fmt: skip
+    elif isinstance(message, Seat):
+        obj = {"r": message.round_id, "node": message.node, "i": message.index, "out": list(message.out),
+               "in": list(message.ins), "path": list(message.path), "mem": list(message.members),
+               "pl": [[p.index, p.node, p.detail, list(p.path)] for p in message.places]}  # fmt: skip
     elif isinstance(message, Result):
-        obj = {"r": message.round_id, "idx": list(message.wire_indices), "mem": list(message.members),
-               "ad": message.announce_digest}  # fmt: skip
+        obj = {"r": message.round_id, "idx": list(message.wire_indices), "ad": message.announce_digest}
     elif isinstance(message, Abort):
         obj = {"r": message.round_id, "why": message.reason}
     else:
@@ -264,24 +295,27 @@ def decode_body(kind: Kind, body: bytes) -> Message:
     m = _map(unpack_limited(body, what, BODY_LIMITS), BODY_KEYS[kind], what)
     r = _typed(m, "r", int, what)
     if kind is Kind.ANNOUNCE:
-        graph_obj = _typed(m, "g", dict, what)
-        if any(type(v) is not str or not valid_id(v) for v in graph_obj):
-            raise CodecError(f"{what}.g: keys must be node ids")
-        graph: list[tuple[str, tuple[str, ...]]] = []
-        for v in sorted(graph_obj):
-            graph.append((v, _str_list(graph_obj, v, f"{what}.g")))
         dummy = m["dummy"]
         if dummy is not None and type(dummy) is not str:
             raise CodecError(f"{what}.dummy: expected str or nil")
         return _build(  # type: ignore[no-any-return]
             Announce, what, round_id=r, zone=_typed(m, "z", str, what), base=_typed(m, "base", str, what),
-            members=_str_list(m, "mem", what), graph=tuple(graph), dummy=dummy,
+            n_members=_typed(m, "n", int, what), leader=_typed(m, "lead", str, what),
+            members_digest=_digest_field(m, what, "md"), roster=_digest_field(m, what, "ro"),
+            n_contributors=_typed(m, "nc", int, what), dummy=dummy,
             grid_lo_kmh=_typed(m, "lo", float, what), grid_hi_kmh=_typed(m, "hi", float, what),
             grid_m=_typed(m, "m", int, what), arithmetic=_enum(Arithmetic, _typed(m, "ar", str, what), what),
             frac_bits=_typed(m, "fb", int, what), mask=_enum(MaskMode, _typed(m, "mask", str, what), what),
             affine_a=_typed(m, "a", float, what), affine_b=_typed(m, "b", float, what),
             timeout_s=_typed(m, "to", float, what), epoch=_typed(m, "ep", int, what),
             cost_bound=_typed(m, "cb", float, what),
+        )  # fmt: skip
+    if kind is Kind.SEAT:
+        places = tuple(_place(p, f"{what}.pl") for p in _typed(m, "pl", list, what))
+        return _build(  # type: ignore[no-any-return]
+            Seat, what, round_id=r, node=_typed(m, "node", str, what), index=_typed(m, "i", int, what),
+            out=_str_list(m, "out", what), ins=_str_list(m, "in", what), path=_digests(m["path"], f"{what}.path"),
+            places=places, members=_str_list(m, "mem", what),
         )  # fmt: skip
     if kind in _SEALED_TYPES:
         return _build(  # type: ignore[no-any-return]
@@ -296,8 +330,7 @@ def decode_body(kind: Kind, body: bytes) -> Message:
         )  # fmt: skip
     if kind is Kind.RESULT:
         return _build(  # type: ignore[no-any-return]
-            Result, what, round_id=r, wire_indices=_int_list(m, "idx", what), members=_str_list(m, "mem", what),
-            announce_digest=_digest_field(m, what),
+            Result, what, round_id=r, wire_indices=_int_list(m, "idx", what), announce_digest=_digest_field(m, what),
         )  # fmt: skip
     return _build(Abort, what, round_id=r, reason=_typed(m, "why", str, what))  # type: ignore[no-any-return]
 
@@ -328,11 +361,9 @@ def encode_message(message: Message, sender: str, signature: bytes = b"") -> byt
 
 
 def announce_digest(announce: Announce) -> bytes:
-    """The digest shares, aggregates and results bind to: of the announce's body with its graph
-    in a canonical (sorted) order, so the base station's object and a vehicle's decoded copy
-    give the same bytes."""
-    canonical = replace(announce, graph=tuple(sorted(announce.graph)))
-    return digest(encode_body(canonical))
+    """The digest shares, aggregates and results bind to: of the announce's body (which commits
+    to the roster, and so to every seat)."""
+    return digest(encode_body(announce))
 
 
 def decode_message(data: bytes) -> tuple[Envelope, Message]:

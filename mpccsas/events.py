@@ -15,6 +15,8 @@ class Phase(StrEnum):
     """No round, or a round we are not a member of."""
     SHARING = "sharing"
     """Vehicle/dummy: shares sent, waiting for in-neighbours' shares."""
+    AWAITING_SEAT = "awaiting-seat"
+    """Vehicle/dummy: the announce is in, our seat (if we have one) not yet."""
     AWAITING_KEY = "awaiting-key"
     """Vehicle: a group-masked round whose group key the member set's leader has not sent yet."""
     AWAITING_RESULT = "awaiting-result"

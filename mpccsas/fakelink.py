@@ -21,7 +21,7 @@ from .basestation import BaseStationMachine
 from .errors import MpccsasError
 from .events import Accepted, Advice, Clipped, Decided, Output, Refused, Rejected, RoundFailed
 from .graph import Digraph
-from .messages import Abort, Aggregate, Announce, GroupKey, Message, Nack, Result, Share, kind_of
+from .messages import Abort, Aggregate, Announce, GroupKey, Message, Nack, Result, Seat, Share, kind_of
 from .vehicle import ParticipantMachine
 
 
@@ -82,6 +82,8 @@ class FakeLink:
             targets = list(self.participants)
         elif isinstance(message, (Share, GroupKey, Nack)):
             targets = [message.recipient]
+        elif isinstance(message, Seat):
+            targets = [message.node]
         elif isinstance(message, Aggregate):
             targets = [self.base.base_id]
         v2v = isinstance(message, (Share, GroupKey, Nack))

@@ -4,7 +4,8 @@ Construction validates every field, so a message object that exists is well form
 (codec.py) holds the wire keys and the byte layout. Vectors are carried as :class:`Vector` (dtype tag plus raw
 little-endian bytes) and checked against the round's announce by the state machines.
 
-Round flow: Announce (base -> all), Share (vehicle -> out-neighbour, sealed), Aggregate
+Round flow: Announce (base -> all) and a Seat per contributor (base -> it: its neighbours,
+proved against the announce's roster root), Share (vehicle -> out-neighbour, sealed), Aggregate
 (vehicle/dummy -> base, sealed), Result (base -> all, signed) or Abort (base -> all, signed);
 GroupKey (leader -> member, sealed) in group-masked rounds, and Nack (member -> the peer whose
 share or key it still waits for, sealed) where the radio lost one.
@@ -37,6 +38,8 @@ MAX_MEMBERS = 4096
 MAX_GRID = 10_000
 MAX_EPOCH = 2**63 - 1
 DIGEST_BYTES = 32
+MAX_PATH = 16
+"""Merkle path length of a roster of up to MAX_MEMBERS + 1 leaves (ceil(log2(4097)) = 13)."""
 
 
 class Kind(StrEnum):
@@ -47,6 +50,7 @@ class Kind(StrEnum):
     ABORT = "abort"
     GROUPKEY = "groupkey"
     NACK = "nack"
+    SEAT = "seat"
 
 
 class Arithmetic(StrEnum):
@@ -120,12 +124,21 @@ class Vector:
 
 @dataclass(frozen=True, slots=True)
 class Announce:
+    """A round's public terms, the same for everybody and of constant size: who takes part
+    comes in each contributor's :class:`Seat`, authenticated by the ``roster`` root."""
+
     round_id: int
     zone: str
     base: str
-    members: tuple[str, ...]
-    # out-neighbours of every member and of the dummy (if any), as sorted pairs for hashability
-    graph: tuple[tuple[str, tuple[str, ...]], ...]
+    n_members: int
+    leader: str
+    """The member that draws the round's group key: the smallest member id (seat index 0)."""
+    members_digest: bytes
+    """roster.members_digest of the member ids (the leader's seat lists them)."""
+    roster: bytes
+    """Merkle root over the contributors' seats (roster.py): a seat proves itself against it."""
+    n_contributors: int
+    """Members plus the dummy if the graph uses it (leaves of the roster)."""
     dummy: str | None
     grid_lo_kmh: float
     grid_hi_kmh: float
@@ -144,28 +157,20 @@ class Announce:
         _check_round(self.round_id)
         _check_id("zone", self.zone)
         _check_id("base", self.base)
-        if not 0 < len(self.members) <= MAX_MEMBERS:
-            raise ValueError(f"members must hold 1..{MAX_MEMBERS} ids")
-        for m in self.members:
-            _check_id("member", m)
-        if len(set(self.members)) != len(self.members):
-            raise ValueError("member ids must be unique")
+        _check_id("leader", self.leader)
+        for count in (self.n_members, self.n_contributors):
+            if isinstance(count, bool) or not isinstance(count, int) or not 0 < count <= MAX_MEMBERS + 1:
+                raise ValueError(f"member counts must be in 1..{MAX_MEMBERS}")
+        if self.n_members > MAX_MEMBERS:
+            raise ValueError(f"a round has 1..{MAX_MEMBERS} members")
+        if self.n_contributors != self.n_members + (self.dummy is not None):
+            raise ValueError("contributors are the members plus the dummy, if the round uses it")
+        _check_digest(self.members_digest)
+        _check_digest(self.roster)
         if self.dummy is not None:
             _check_id("dummy", self.dummy)
-            if self.dummy in self.members:
+            if self.dummy == self.leader:
                 raise ValueError("the dummy id must not be a member id")
-        nodes = set(self.members) | ({self.dummy} if self.dummy else set())
-        heads = [v for v, _ in self.graph]
-        if sorted(heads) != sorted(nodes):
-            raise ValueError("graph must list exactly the members and the dummy")
-        for v, outs in self.graph:
-            for t in outs:
-                if t not in nodes or t == v:
-                    raise ValueError(f"graph edge {v} -> {t} is invalid")
-            if v != self.dummy and not outs:
-                raise ValueError(f"member {v} has out-degree 0; the dummy must be attached")
-        if self.dummy is not None and dict(self.graph)[self.dummy]:
-            raise ValueError("the dummy has no out-neighbours")
         if not (math.isfinite(self.grid_lo_kmh) and math.isfinite(self.grid_hi_kmh)):
             raise ValueError("grid bounds must be finite")
         if not 0 < self.grid_lo_kmh < self.grid_hi_kmh:
@@ -187,16 +192,58 @@ class Announce:
     def dtype(self) -> str:
         return DTYPE_RING if self.arithmetic is Arithmetic.RING else DTYPE_REAL
 
-    def out_of(self, node: str) -> tuple[str, ...]:
-        return dict(self.graph)[node]
 
-    def in_of(self, node: str) -> tuple[str, ...]:
-        return tuple(v for v, outs in self.graph if node in outs)
+@dataclass(frozen=True, slots=True)
+class Place:
+    """Where one contributor sits in the roster: its index, id and detail digest (of its
+    neighbours, which stay undisclosed) and the Merkle path that proves it."""
 
-    @property
-    def contributors(self) -> tuple[str, ...]:
-        """Everyone who sends an aggregate: all members plus the dummy if the graph uses it."""
-        return (*self.members, self.dummy) if self.dummy is not None else self.members
+    index: int
+    node: str
+    detail: bytes
+    path: tuple[bytes, ...]
+
+    def __post_init__(self) -> None:
+        if isinstance(self.index, bool) or not isinstance(self.index, int) or not 0 <= self.index <= MAX_MEMBERS:
+            raise ValueError("a roster index is in 0..MAX_MEMBERS")
+        _check_id("node", self.node)
+        _check_digest(self.detail)
+        if len(self.path) > MAX_PATH or any(not isinstance(d, bytes) or len(d) != DIGEST_BYTES for d in self.path):
+            raise ValueError("a Merkle path is at most MAX_PATH 32-byte digests")
+
+
+@dataclass(frozen=True, slots=True)
+class Seat:
+    """One contributor's part of a round, from the base station to it alone: its roster index,
+    out- and in-neighbours, the path proving them against the announce's roster root, and the
+    places of its out-neighbours and of the leader (so it can check them against the zone's
+    topology). The leader's seat also lists every member (it seals them the group key)."""
+
+    round_id: int
+    node: str
+    index: int
+    out: tuple[str, ...]
+    ins: tuple[str, ...]
+    path: tuple[bytes, ...]
+    places: tuple[Place, ...]
+    members: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        _check_round(self.round_id)
+        _check_id("node", self.node)
+        if isinstance(self.index, bool) or not isinstance(self.index, int) or not 0 <= self.index <= MAX_MEMBERS:
+            raise ValueError("a roster index is in 0..MAX_MEMBERS")
+        for group in (self.out, self.ins, self.members):
+            if len(group) > MAX_MEMBERS or len(set(group)) != len(group):
+                raise ValueError("neighbour and member lists hold distinct ids")
+            for v in group:
+                _check_id("neighbour", v)
+        if self.node in self.out or self.node in self.ins:
+            raise ValueError("a contributor is not its own neighbour")
+        if len(self.path) > MAX_PATH or any(not isinstance(d, bytes) or len(d) != DIGEST_BYTES for d in self.path):
+            raise ValueError("a Merkle path is at most MAX_PATH 32-byte digests")
+        if len(self.places) > MAX_MEMBERS + 1:
+            raise ValueError("too many places")
 
 
 def _check_sealed(m: Share | GroupKey | Nack) -> None:
@@ -273,9 +320,9 @@ class Result:
     """Every position of the (possibly permuted) aggregate that reaches its minimum, ascending;
     vehicles map them to grid speeds and adopt the highest (the base station breaks no tie, so
     in a permuted round it learns nothing of the order)."""
-    members: tuple[str, ...]
     announce_digest: bytes
-    """Digest of the announce this result decides: a result never applies to another round's set."""
+    """Digest of the announce this result decides: a result never applies to another round's set
+    (the announce's roster fixes the members, so the result need not list them)."""
 
     def __post_init__(self) -> None:
         _check_round(self.round_id)
@@ -286,8 +333,6 @@ class Result:
             raise ValueError("wire_indices must be 1..MAX_GRID positions in range")
         if any(b <= a for a, b in itertools.pairwise(idx)):
             raise ValueError("wire_indices must be strictly ascending")
-        if len(self.members) > MAX_MEMBERS:
-            raise ValueError(f"a result names at most {MAX_MEMBERS} members")
         _check_digest(self.announce_digest)
 
 
@@ -302,8 +347,8 @@ class Abort:
             raise ValueError("reason must be a str of at most 256 chars")
 
 
-Message = Announce | Share | Aggregate | Result | Abort | GroupKey | Nack
-MESSAGE_TYPES = (Announce, Share, Aggregate, Result, Abort, GroupKey, Nack)
+Message = Announce | Seat | Share | Aggregate | Result | Abort | GroupKey | Nack
+MESSAGE_TYPES = (Announce, Seat, Share, Aggregate, Result, Abort, GroupKey, Nack)
 
 KIND_OF: dict[type, Kind] = {
     Announce: Kind.ANNOUNCE,
@@ -313,6 +358,7 @@ KIND_OF: dict[type, Kind] = {
     Abort: Kind.ABORT,
     GroupKey: Kind.GROUPKEY,
     Nack: Kind.NACK,
+    Seat: Kind.SEAT,
 }
 
 

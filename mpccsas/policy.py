@@ -19,12 +19,12 @@ from dataclasses import dataclass, field
 
 from .errors import ConfigError
 from .grid import SpeedGrid
-from .messages import Announce, Arithmetic, MaskMode
+from .messages import Announce, Arithmetic, MaskMode, Seat
 
 DEFAULT_MASKS = frozenset({MaskMode.GROUP, MaskMode.GROUP_PERMUTED})
-GraphCheck = Callable[[Announce], str | None]
-"""Confirms a member's out-neighbours from a source the base station does not control; returns
-a reason to refuse, or None."""
+GraphCheck = Callable[[Announce, Seat], str | None]
+"""Confirms a member's out-neighbours (its seat) from a source the base station does not
+control; returns a reason to refuse, or None."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -53,8 +53,9 @@ class Policy:
         if not lo < hi:
             raise ConfigError(f"policy.advice_kmh: need lo < hi, got {self.advice_kmh}")
 
-    def refusal(self, a: Announce, me: str) -> str | None:
-        """Why ``me`` must not take part in ``a``'s round (a short reason), or None."""
+    def refusal(self, a: Announce, seat: Seat) -> str | None:
+        """Why ``seat.node`` must not take part in ``a``'s round (a short reason), or None. The
+        seat has been proved against the announce's roster (vehicle.seat_problem)."""
         if a.mask not in self.masks:
             return "mask"
         if self.zone is not None and a.zone != self.zone:
@@ -69,13 +70,13 @@ class Policy:
             return "arithmetic"
         if a.mask is MaskMode.AFFINE and self.mapping is not None and (a.affine_a, a.affine_b) != self.mapping:
             return "mapping"
-        if len(a.members) < self.min_members:
+        if a.n_members < self.min_members:
             return "members"
-        real = [t for t in a.out_of(me) if t in a.members]
+        real = [t for t in seat.out if t != a.dummy]
         if len(real) < self.min_out:
             return "out_neighbours"
         if self.graph_check is not None:
-            return self.graph_check(a)
+            return self.graph_check(a, seat)
         return None
 
     def advice_allowed(self, speed_kmh: float) -> bool:

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from . import codec, masks, ring, sharing
+from . import codec, masks, ring, roster, sharing
 from .binding import NO_DIGEST, Binding
 from .errors import AuthError, CodecError, LocalProtocolError, MpccsasError, RemoteProtocolError
 from .events import Accepted, Advice, Clipped, Output, Phase, Refused, Rejected, RoundFailed, Sealer
@@ -46,6 +46,7 @@ from .messages import (
     Message,
     Nack,
     Result,
+    Seat,
     Share,
     Vector,
     kind_of,
@@ -63,6 +64,9 @@ RESEND_FRACTION = 0.125
 """Default ``resend_s`` as a fraction of the announced timeout: seven nacks fit in a round."""
 RESEND_MIN_S = 0.02
 WAIT_SAMPLES = 16
+MAX_EARLY_SEATS = 4
+"""Seats kept per round before its announce, and rounds kept (a forged one must not take the
+genuine one's slot: every candidate is checked once the roster root is known)."""
 MAX_RESENDS = 8
 """Resends a member owes one peer per round: a peer that nacks more is rejected, so a
 misbehaving member cannot make another flood the radio."""
@@ -89,8 +93,37 @@ def round_mask(announce: Announce, group_key: bytes | None) -> masks.Mask:
 
 
 def leader(announce: Announce) -> str:
-    """Who draws the member set's group key: its smallest id (every member computes the same)."""
-    return min(announce.members)
+    """Who draws the member set's group key: its smallest id, seat 0 of the roster (each
+    member's seat proves the leader's place)."""
+    return announce.leader
+
+
+def seat_problem(a: Announce, seat: Seat, me: str) -> str | None:
+    """Why ``seat`` is not ``me``'s place in ``a``'s roster (None: it is). Checks the Merkle
+    path of the seat and of every place it names, that every out-neighbour has a place, the
+    leader's place (index 0) in group-masked rounds, and the leader's member list."""
+    if seat.node != me or seat.round_id != a.round_id:
+        return "seat for another node or round"
+    own = roster.leaf(seat.index, me, roster.detail(seat.out, seat.ins))
+    if roster.root_from(own, seat.index, a.n_contributors, seat.path) != a.roster:
+        return "seat does not prove itself against the announce's roster"
+    places: dict[str, int] = {}
+    for place in seat.places:
+        leaf = roster.leaf(place.index, place.node, place.detail)
+        if roster.root_from(leaf, place.index, a.n_contributors, place.path) != a.roster:
+            return f"place of {place.node} does not prove itself against the roster"
+        places[place.node] = place.index
+    if any(t not in places for t in seat.out):
+        return "an out-neighbour has no place in the roster"
+    if a.mask is not MaskMode.AFFINE:
+        if me == a.leader:
+            if seat.index != 0 or roster.members_digest(seat.members) != a.members_digest:
+                return "the leader's seat does not list the announced members"
+        elif places.get(a.leader) != 0:
+            return "the leader has no place at the roster's head"
+    if a.dummy is not None and me == a.dummy and seat.index != a.n_contributors - 1:
+        return "the dummy sits last in the roster"
+    return None
 
 
 def mask_bound(announce: Announce) -> float:
@@ -123,6 +156,8 @@ class _Round:
     """Our cost on the round's grid (clipped), kept while we wait for the group key."""
     key_from: bytes | None = None
     """The sealed group key we took this round (a repeat is harmless, another one is not)."""
+    seat: Seat | None = None
+    """Our place in the round (None until it came, and for a round we only observe)."""
     sent: dict[str, list[Share | GroupKey]] = field(default_factory=dict)
     """What we sent each peer this round, kept as sent: a nack gets the same bytes again."""
     resent: dict[str, int] = field(default_factory=dict)
@@ -150,6 +185,7 @@ class ParticipantMachine:
         self._round: _Round | None = None
         self._last_round_id = -1
         self._buffer: dict[tuple[int, str, str], Share | GroupKey] = {}
+        self._early_seats: dict[int, list[Seat]] = {}
         self._waits: deque[float] = deque(maxlen=WAIT_SAMPLES)
         """How long the shares of our last rounds took to arrive (those that needed no nack)."""
 
@@ -171,11 +207,15 @@ class ParticipantMachine:
     def handle(self, message: Message, now: float, sender: str | None = None) -> list[Output]:
         """Feed one authenticated message. ``sender`` is the envelope's authenticated signer
         (the shell passes it; base-station messages must come from the base)."""
-        if isinstance(message, (Announce, Result, Abort)) and sender is not None and sender != self.base_id:
+        if isinstance(message, (Announce, Seat, Result, Abort)) and sender is not None and sender != self.base_id:
             raise self._error(f"{kind_of(message).value} not from the base station", message, sender)
         rid = message.round_id
         if isinstance(message, Announce):
             return self._on_announce(message, now)
+        if isinstance(message, Seat) and (self._round is None or rid > self._round.announce.round_id):
+            if rid <= self._last_round_id:
+                raise self._error("stale seat", message, sender)
+            return self._buffer_seat(message)
         if rid <= self._last_round_id and (self._round is None or rid != self._round.announce.round_id):
             raise self._error("stale round", message, sender)
         if self._round is None or rid > self._round.announce.round_id:
@@ -221,7 +261,7 @@ class ParticipantMachine:
     def _owed(self, r: _Round) -> list[str]:
         """Who still owes us a share (or, while we wait for it, the group key)."""
         if r.phase is Phase.AWAITING_KEY:
-            return [leader(r.announce)]
+            return [r.announce.leader]
         return sorted(r.expected - set(r.vectors))
 
     def _nack(self, r: _Round, peer: str) -> Nack:
@@ -246,26 +286,57 @@ class ParticipantMachine:
         if current is not None and current.phase in IN_PROGRESS:
             out.append(RoundFailed(current.announce.round_id, "superseded by a newer round"))
         self._drop_buffer_below(a.round_id)
-        digest = codec.announce_digest(a)
-        refusal = self._refusal(a) if self.node_id in dict(a.graph) else None
-        if self.node_id not in dict(a.graph) or refusal is not None:
+        self._round = _Round(a, Phase.AWAITING_SEAT, now + a.timeout_s, frozenset(), codec.announce_digest(a))
+        for seat in self._early_seats.pop(a.round_id, []):
+            if seat_problem(a, seat, self.node_id) is None:
+                out.extend(self._on_seat(seat, now))
+                break
+        self._early_seats = {rid: v for rid, v in self._early_seats.items() if rid > a.round_id}
+        return out
+
+    def _on_seat(self, seat: Seat, now: float) -> list[Output]:
+        r = self._current()
+        a = r.announce
+        problem = seat_problem(a, seat, self.node_id)
+        if problem is not None:
+            raise self._error(problem, seat, a.base)
+        out: list[Output] = [Accepted(a.round_id, "seat", a.base)] if self.transcript else []
+        refusal = self._refusal(a, seat)
+        if refusal is not None:
             # Refused rounds are followed as an observer: nothing is sent, whatever the reason.
-            self._round = _Round(a, Phase.IDLE, now + a.timeout_s, frozenset(), digest)
-            if refusal is not None:
-                out.append(Refused(a.round_id, refusal))
-            return out
-        self._round = _Round(a, Phase.SHARING, now + a.timeout_s, frozenset(a.in_of(self.node_id)), digest)
-        self._round.started = now
-        self._round.nack_at = now + self._resend_after(a)
-        out.extend(self._start(self._round))
+            r.phase = Phase.IDLE
+            return [*out, Refused(a.round_id, refusal)]
+        r.seat, r.expected, r.phase = seat, frozenset(seat.ins), Phase.SHARING
+        r.started, r.nack_at = now, now + self._resend_after(a)
+        out.extend(self._start(r))
         for key in sorted(k for k in self._buffer if k[0] == a.round_id):
             share = self._buffer.pop(key)
             try:
                 out.extend(self.handle(share, now))
             except MpccsasError as exc:
                 out.append(Rejected(share.round_id, share.sender, str(exc)))
-        out.extend(self._maybe_aggregate(self._round, now))
+        out.extend(self._maybe_aggregate(r, now))
         return out
+
+    def _on_repeat_seat(self, seat: Seat, now: float) -> list[Output]:
+        r = self._current()
+        if r.seat == seat:
+            return []
+        raise self._error("a second, different seat this round", seat, r.announce.base)
+
+    def _buffer_seat(self, seat: Seat) -> list[Output]:
+        """A seat before its announce (they travel on separate keys): kept, a few per round,
+        until the announce says which one proves itself."""
+        if seat.node != self.node_id:
+            raise self._error("seat for another node", seat, self.base_id)
+        if self._last_round_id >= 0 and seat.round_id > self._last_round_id + MAX_ROUNDS_AHEAD:
+            raise self._error("seat for a round too far ahead", seat, self.base_id)
+        held = self._early_seats.setdefault(seat.round_id, [])
+        if seat not in held:
+            if len(held) >= MAX_EARLY_SEATS or len(self._early_seats) > MAX_EARLY_SEATS:
+                raise self._error("early-seat buffer full", seat, self.base_id)
+            held.append(seat)
+        return []
 
     def _on_share(self, s: Share, now: float) -> list[Output]:
         r = self._current()
@@ -295,7 +366,7 @@ class ParticipantMachine:
             if r.key_from == g.sealed:
                 return []  # a repeat
             raise self._error("second, different group key this round", g)
-        if g.recipient != self.node_id or g.sender != leader(r.announce):
+        if g.recipient != self.node_id or g.sender != r.announce.leader:
             raise self._error("group key not from the member set's leader", g)
         try:
             key = self._sealer.unseal(self._share_binding(g, r.digest), g.sealed)
@@ -312,10 +383,10 @@ class ParticipantMachine:
 
     def _on_nack(self, n: Nack, now: float) -> list[Output]:
         r = self._current()
-        a = r.announce
-        owes = set(a.out_of(self.node_id)) if self.node_id in dict(a.graph) else set()
-        if self.node_id in a.members and leader(a) == self.node_id and a.mask is not MaskMode.AFFINE:
-            owes |= set(a.members) - {self.node_id}
+        seat = r.seat
+        owes = set(seat.out) if seat is not None else set()
+        if seat is not None and seat.members:  # the leader owes every member the group key
+            owes |= set(seat.members) - {self.node_id}
         if n.recipient != self.node_id or n.sender not in owes:
             raise self._error("nack from a node we owe nothing this round", n)
         try:
@@ -330,6 +401,10 @@ class ParticipantMachine:
         r.resent[n.sender] = r.resent.get(n.sender, 0) + 1
         return list(sent)
 
+    def _buffer_current(self, s: Share | GroupKey, now: float) -> list[Output]:
+        """A share or key of this round before our seat: kept until the seat is in."""
+        return self._buffer_early(s)
+
     def _on_late_nack(self, n: Nack, now: float) -> list[Output]:
         """A nack once the round ended: the peer's copy of the end is on its way."""
         return []
@@ -342,7 +417,7 @@ class ParticipantMachine:
 
     def _on_result(self, res: Result, now: float) -> list[Output]:
         r = self._current()
-        if res.announce_digest != r.digest or res.members != r.announce.members:
+        if res.announce_digest != r.digest:
             raise self._error("result does not answer this round's announce", res)
         if res.wire_indices[-1] >= r.announce.grid_m:
             raise self._error("result index outside the grid", res)
@@ -431,8 +506,8 @@ class ParticipantMachine:
         r.phase = Phase.AWAITING_RESULT
         return [Aggregate(a.round_id, self.node_id, Vector.of(total), a.base, r.digest)]
 
-    def _refusal(self, a: Announce) -> str | None:
-        """Why this node takes no part in ``a`` (its policy), or None."""
+    def _refusal(self, a: Announce, seat: Seat) -> str | None:
+        """Why this node takes no part in ``a`` seated at ``seat`` (its policy), or None."""
         return None
 
     def _start(self, r: _Round) -> list[Output]:
@@ -458,6 +533,17 @@ _TABLE: dict[tuple[Phase, Kind], _Handler] = {
     (Phase.DONE, Kind.RESULT): ParticipantMachine._on_repeat,
     (Phase.SHARING, Kind.ABORT): ParticipantMachine._on_abort,
     (Phase.AWAITING_RESULT, Kind.ABORT): ParticipantMachine._on_abort,
+    (Phase.AWAITING_SEAT, Kind.SEAT): ParticipantMachine._on_seat,
+    (Phase.AWAITING_SEAT, Kind.SHARE): ParticipantMachine._buffer_current,
+    (Phase.AWAITING_SEAT, Kind.GROUPKEY): ParticipantMachine._buffer_current,
+    (Phase.AWAITING_SEAT, Kind.NACK): ParticipantMachine._on_late_nack,
+    (Phase.AWAITING_SEAT, Kind.RESULT): ParticipantMachine._on_observed,
+    (Phase.AWAITING_SEAT, Kind.ABORT): ParticipantMachine._on_observed,
+    (Phase.SHARING, Kind.SEAT): ParticipantMachine._on_repeat_seat,
+    (Phase.AWAITING_KEY, Kind.SEAT): ParticipantMachine._on_repeat_seat,
+    (Phase.AWAITING_RESULT, Kind.SEAT): ParticipantMachine._on_repeat_seat,
+    (Phase.DONE, Kind.SEAT): ParticipantMachine._on_repeat_seat,
+    (Phase.ABORTED, Kind.SEAT): ParticipantMachine._on_repeat_seat,
     (Phase.IDLE, Kind.RESULT): ParticipantMachine._on_observed,
     (Phase.IDLE, Kind.ABORT): ParticipantMachine._on_observed,
     (Phase.ABORTED, Kind.ABORT): ParticipantMachine._on_repeat,
@@ -501,8 +587,8 @@ class VehicleMachine(ParticipantMachine):
         self._real_rng = real_rng
         self._policy = policy
 
-    def _refusal(self, a: Announce) -> str | None:
-        return None if self._policy is None else self._policy.refusal(a, self.node_id)
+    def _refusal(self, a: Announce, seat: Seat) -> str | None:
+        return None if self._policy is None else self._policy.refusal(a, seat)
 
     def _start(self, r: _Round) -> list[Output]:
         a = r.announce
@@ -521,11 +607,12 @@ class VehicleMachine(ParticipantMachine):
         r.values = values
         if a.mask is MaskMode.AFFINE:
             return [*out, *self._share(r, None)]
-        if leader(a) != self.node_id:
+        if a.leader != self.node_id:
             r.phase = Phase.AWAITING_KEY  # the leader's key is on its way (or buffered)
             return out
         key = b"".join(int(x).to_bytes(8, "little") for x in self._draw(4))
-        for member in a.members:
+        assert r.seat is not None
+        for member in r.seat.members:
             if member != self.node_id:
                 bound = Binding("groupkey", self._sealer.zone, a.round_id, self.node_id, member, r.digest)
                 gk = GroupKey(a.round_id, self.node_id, member, self._sealer.seal(bound, key))
@@ -535,7 +622,7 @@ class VehicleMachine(ParticipantMachine):
 
     def _take_key(self, r: _Round, key: bytes, now: float) -> list[Output]:
         if r.phase is not Phase.AWAITING_KEY:
-            raise self._error("group key after this node already shared", None, leader(r.announce))
+            raise self._error("group key after this node already shared", None, r.announce.leader)
         r.phase = Phase.SHARING
         return [*self._share(r, key), *self._maybe_aggregate(r, now)]
 
@@ -545,11 +632,12 @@ class VehicleMachine(ParticipantMachine):
         assert r.values is not None
         values = r.values
         r.mask = round_mask(a, key)
-        outs = a.out_of(self.node_id)
+        assert r.seat is not None
+        outs = r.seat.out
         k = len(outs) + 1
         shares: list[AnyVec]
         if a.arithmetic is Arithmetic.RING:
-            ring.check_capacity(ring.FixedPoint(a.frac_bits), max_abs_value=mask_bound(a), parties=len(a.contributors))
+            ring.check_capacity(ring.FixedPoint(a.frac_bits), max_abs_value=mask_bound(a), parties=a.n_contributors)
             shares = sharing.split(encode_masked(a, r.mask, values), k, self._draw)
         else:
             masked = r.mask.apply(values)

@@ -31,7 +31,7 @@ from mpccsas.experiments import BASE_ID, paper_fleet
 from mpccsas.fakelink import FakeLink, RoundOutcome, make_keyrings
 from mpccsas.graph import Digraph
 from mpccsas.grid import SpeedGrid
-from mpccsas.messages import Aggregate, Announce, MaskMode, Message, Result, Share, Vector
+from mpccsas.messages import Aggregate, Announce, MaskMode, Message, Result, Seat, Share, Vector
 from mpccsas.sharing import numpy_source
 from mpccsas.vehicle import VehicleMachine
 from nodes.net.zone_config import GraphConfig
@@ -176,7 +176,7 @@ def _announce(n: int, m: int = 100) -> tuple[Announce, dict[str, Keyring], list[
     fleet = paper_vehicles(n)
     ids = [v for v, _ in fleet]
     base = BaseStationMachine(BASE_ID, _params(m))
-    (announce,) = base.start_round(ids, Digraph.ring(ids), 0.0)
+    announce = base.start_round(ids, Digraph.ring(ids), 0.0)[0]
     assert isinstance(announce, Announce)
     return announce, _keyrings(ids), fleet
 
@@ -257,18 +257,28 @@ def time_op(fn: Callable[[], object], *, batch_s: float = 0.02, repeats: int = 5
 
 
 def _handle_announce_us(n: int, repeats: int) -> dict[str, float]:
-    """VehicleMachine.handle(announce) for the first vehicle: evaluate, mask, encode, split and
-    seal its share. Each call gets a fresh round id (a repeat of the same announce is a no-op)."""
-    announce, keyrings, fleet = _announce(n)
+    """VehicleMachine.handle(announce) and handle(its seat) for the first vehicle: check the
+    seat, evaluate, mask, encode, split and seal its share. Each call gets a fresh round id (a
+    repeat of the same announce is a no-op)."""
+    fleet = paper_vehicles(n)
+    ids = [v for v, _ in fleet]
     me, model = fleet[0]
+    out = BaseStationMachine(BASE_ID, _params()).start_round(ids, Digraph.ring(ids), 0.0)
+    announce = out[0]
+    (seat,) = [o for o in out if isinstance(o, Seat) and o.node == me]
+    assert isinstance(announce, Announce)
+    keyrings = _keyrings(ids)
     machine = VehicleMachine(me, BASE_ID, model, keyrings[me], numpy_source(np.random.default_rng(SEED)))
     per_batch = 200
-    pending = iter([dataclasses.replace(announce, round_id=r) for r in range(1, per_batch * repeats + 2)])
-    machine.handle(next(pending), 0.0, BASE_ID)  # the first pays the X25519 precomputation
+    pending = iter([(dataclasses.replace(announce, round_id=r), dataclasses.replace(seat, round_id=r))
+                    for r in range(1, per_batch * repeats + 2)])  # fmt: skip
 
     def call() -> None:
-        machine.handle(next(pending), 0.0, BASE_ID)
+        a, s = next(pending)
+        machine.handle(a, 0.0, BASE_ID)
+        machine.handle(s, 0.0, BASE_ID)
 
+    call()  # the first pays the X25519 precomputation
     per_call = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -329,7 +339,7 @@ def crypto_codec(m: int = 100, announce_ns: Sequence[int] = (6, 120), repeats: i
     for n in announce_ns:
         announce, rings, fleet = _announce(n, m)
         ops |= _codec_ops(f"announce_n{n}", announce, rings[BASE_ID], rings[fleet[0][0]], repeats)
-        result = Result(announce.round_id, (0,), announce.members, codec.announce_digest(announce))
+        result = Result(announce.round_id, (0,), codec.announce_digest(announce))
         ops |= _codec_ops(f"result_n{n}", result, rings[BASE_ID], rings[fleet[0][0]], repeats)
         ops[f"vehicle_handle_announce_n{n}"] = _handle_announce_us(n, repeats)
     paths = {n: _vehicle_path(n) for n in announce_ns}

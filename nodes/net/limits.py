@@ -21,8 +21,9 @@ MAX_VECTOR_BYTES = 8 * 10_000
 
 FRAME_LIMITS: dict[str, int] = {
     # protocol frames (codec envelopes)
-    "announce": MAX_FRAME_BYTES,  # MAX_MEMBERS ids and their out-neighbours
-    "result": 512 * _KIB,  # the member list
+    "announce": 4 * _KIB,  # the round's terms and the roster root: constant size
+    "seat": MAX_FRAME_BYTES,  # a leader's member list, or a complete graph's places
+    "result": 64 * _KIB,  # the tied positions (at most MAX_GRID)
     "share": MAX_VECTOR_BYTES + 4 * _KIB,  # one sealed vector, its header and envelope
     "aggregate": MAX_VECTOR_BYTES + 4 * _KIB,
     "groupkey": 4 * _KIB,  # 32 sealed bytes, a binding header and an envelope

@@ -31,7 +31,7 @@ import zenoh
 from mpccsas import certs, codec
 from mpccsas.auth import KeyDirectory, Keyring
 from mpccsas.errors import AuthError, CodecError, ConfigError, MpccsasError
-from mpccsas.messages import Abort, Aggregate, Announce, GroupKey, Message, Nack, Result, Share, valid_id
+from mpccsas.messages import Abort, Aggregate, Announce, GroupKey, Message, Nack, Result, Seat, Share, valid_id
 from nodes.net import lifecycle, limits, reports, topics
 from nodes.net.inbox import Counters, Inbox, Item
 from nodes.net.keys import NodeKeys
@@ -416,6 +416,8 @@ class NodeRuntime:
             self.publish(topics.groupkey(self.zone, message.recipient), data)
         elif isinstance(message, Nack):
             self.publish(topics.nack(self.zone, message.recipient), data)
+        elif isinstance(message, Seat):
+            self.publish(topics.seat(self.zone, message.node), data)
         elif isinstance(message, Aggregate):
             self.publish(topics.aggregate(self.zone), data)
         elif isinstance(message, Announce):

@@ -2,6 +2,7 @@
 
     mpccsas/<zone>/base/announce       base -> all       Announce (signed)
     mpccsas/<zone>/base/result         base -> all       Result | Abort (signed)
+    mpccsas/<zone>/seat/<node>         base -> one       Seat: its neighbours, proved against the roster
     mpccsas/<zone>/share/<recipient>   vehicle -> one    Share (vector sealed to the recipient)
     mpccsas/<zone>/gkey/<recipient>    leader -> member  GroupKey (the round's group key, sealed)
     mpccsas/<zone>/nack/<recipient>    member -> peer    Nack: resend the share/key I still wait for
@@ -47,6 +48,10 @@ def share(zone: str, recipient: str) -> str:
 
 def groupkey(zone: str, recipient: str) -> str:
     return f"{PREFIX}/{zone}/gkey/{recipient}"
+
+
+def seat(zone: str, node: str) -> str:
+    return f"{PREFIX}/{zone}/seat/{node}"
 
 
 def nack(zone: str, recipient: str) -> str:

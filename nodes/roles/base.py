@@ -246,11 +246,11 @@ class BaseNode:
     def _coalitions(self) -> dict[str, int]:
         """The round's exposure coalition size per member (DESIGN §6): the graph it announced,
         with the dummy counted as part of the base station."""
-        a = self.machine.current
-        if a is None:
+        plan = self.machine.plan
+        if plan is None:
             return {}
-        graph = Digraph.from_edges([v for v, _ in a.graph], dict(a.graph))
-        return graph.coalition_sizes(base_side=[a.dummy] if a.dummy else [])
+        graph = Digraph.from_edges(list(plan.contributors), {v: list(plan.out_of(v)) for v in plan.contributors})
+        return graph.coalition_sizes(base_side=[plan.dummy] if plan.dummy else [])
 
     def _blame(self, failed: RoundFailed) -> tuple[str, ...]:
         """Name who stalled a round that ran out of time; a member named in EXCLUDE_AFTER
@@ -283,8 +283,8 @@ class BaseNode:
                     o.round_id, "ok", o.members, reason="", wire_index=o.wire_indices[0], ties=len(o.wire_indices)
                 )
             elif isinstance(o, RoundFailed):
-                a = self.machine.current
-                members = a.members if a is not None and a.round_id == o.round_id else ()
+                plan = self.machine.plan
+                members = plan.members if plan is not None and plan.announce.round_id == o.round_id else ()
                 blamed = self._blame(o)
                 self._report(o.round_id, "aborted", members, reason=o.reason, wire_index=-1, blamed=blamed)
                 # Re-run at once with who is still present (in lockstep: for the same step).

@@ -1,10 +1,11 @@
 """The V2V graph a round uses, and who can take part: one place for the base station and the
 vehicles, so a vehicle can recompute what an honest base station would announce.
 
-For the configured topologies (ring, complete, random-out seeded by the round id) the graph is
-a function of the member list and the round id alone, so each vehicle checks its own
-out-neighbours in an announce against it (:func:`graph_check`): a base station that edits the
-graph is refused. For the ``bridge`` topology the truth is the SUMO bridge's signed radio graph
+For the configured topologies (ring, complete, random-out seeded by the round id) a member's
+out-neighbours are a function of its roster index, the member count and the round id alone,
+so each vehicle checks the out-neighbours of its seat against it (:func:`graph_check`), by the
+roster places its seat proves: a base station that edits the graph is refused. For the
+``bridge`` topology the truth is the SUMO bridge's signed radio graph
 of the announce's epoch (:class:`RadioTruth`): a vehicle shares only with cars the bridge says
 it can hear.
 """
@@ -14,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from mpccsas.graph import Digraph
-from mpccsas.messages import Announce
+from mpccsas.messages import Announce, Seat
 from mpccsas.policy import GraphCheck
 from nodes.net.zone_config import GraphConfig, PolicyConfig
 
@@ -28,31 +29,54 @@ def build_graph(members: list[str], cfg: GraphConfig, round_hint: int, bridge: d
         return Digraph.ring(members)
     if cfg.topology == "complete":
         return Digraph.from_edges(members, {v: [u for u in members if u != v] for v in members})
-    # random-out: out_degree picks among all other members; bridge: the radio neighbours the
-    # SUMO bridge published, at most out_degree of them (0: all). A fresh pick every round.
+    if cfg.topology == "random-out":
+        n = len(members)
+        return Digraph.from_edges(
+            members, {v: [members[j] for j in random_out(cfg.seed, round_hint, i, n, cfg.out_degree)]
+                      for i, v in enumerate(members)},
+        )  # fmt: skip
+    # bridge: the radio neighbours the SUMO bridge published, at most out_degree of them (0:
+    # all). A fresh pick every round.
     rng = np.random.default_rng([cfg.seed, round_hint])
     known = set(members)
     out: dict[str, list[str]] = {}
     for v in members:
-        if cfg.topology == "random-out":
-            candidates = [u for u in members if u != v]
-        else:
-            candidates = [u for u in (bridge or {}).get(v, []) if u in known and u != v]
+        candidates = [u for u in (bridge or {}).get(v, []) if u in known and u != v]
         if cfg.out_degree and len(candidates) > cfg.out_degree:
             candidates = [str(u) for u in rng.choice(candidates, size=cfg.out_degree, replace=False)]
         out[v] = candidates
     return Digraph.from_edges(members, out)
 
 
+def random_out(seed: int, round_id: int, index: int, n: int, degree: int) -> list[int]:
+    """The roster indices member ``index`` of ``n`` shares with in a random-out round: ``degree``
+    distinct others (all if fewer), drawn from (seed, round, index) alone, so the member can
+    check its seat without the member list."""
+    k = min(degree, n - 1)
+    if k <= 0:
+        return []
+    picks = np.random.default_rng([seed, round_id, index]).choice(n - 1, size=k, replace=False)
+    return sorted(int(j) + (1 if j >= index else 0) for j in picks)
+
+
 def graph_check(cfg: GraphConfig, me: str) -> GraphCheck | None:
-    """For a configured topology, a check that ``me``'s out-neighbours in an announce are the
-    ones the topology gives for its members and round (None for ``bridge``)."""
+    """For a configured topology, a check that the out-neighbours of ``me``'s seat are the
+    roster places the topology gives for its index, the member count and the round (None for
+    ``bridge``). The places are Merkle-proved against the announce (vehicle.seat_problem)."""
     if cfg.topology not in CONFIGURED:
         return None
 
-    def check(a: Announce) -> str | None:
-        expected = build_graph(list(a.members), cfg, a.round_id, None).out.get(me, ())
-        return None if set(a.out_of(me)) == set(expected) else "graph"
+    def check(a: Announce, seat: Seat) -> str | None:
+        n, i = a.n_members, seat.index
+        if cfg.topology == "ring":
+            expected = [(i + 1) % n] if n > 1 else []
+        elif cfg.topology == "complete":
+            expected = [j for j in range(n) if j != i]
+        else:
+            expected = random_out(cfg.seed, a.round_id, i, n, cfg.out_degree)
+        places = {p.node: p.index for p in seat.places}
+        got = sorted(places[t] for t in seat.out if t != a.dummy)
+        return None if got == sorted(expected) and i < n else "graph"
 
     return check
 
@@ -90,10 +114,9 @@ class RadioTruth:
     def knows(self, epoch: int) -> bool:
         return epoch in self._out
 
-    def check(self, a: Announce) -> str | None:
-        """``me``'s announced out-neighbours must be radio neighbours at the announce's epoch."""
+    def check(self, a: Announce, seat: Seat) -> str | None:
+        """``me``'s seated out-neighbours must be radio neighbours at the announce's epoch."""
         heard = self._out.get(a.epoch)
         if heard is None:
             return "graph_unknown"
-        members = set(a.members)
-        return None if all(t in heard for t in a.out_of(self.me) if t in members) else "graph"
+        return None if all(t in heard for t in seat.out if t != a.dummy) else "graph"

@@ -19,10 +19,10 @@ from typing import Any
 from mpccsas import codec
 from mpccsas.errors import ConfigError, MpccsasError
 from mpccsas.events import Accepted, Advice, Clipped, Output, Refused, Rejected, RoundFailed
-from mpccsas.messages import MESSAGE_TYPES, Abort, Announce, GroupKey, MaskMode, Message, Nack, Result, Share
+from mpccsas.messages import MESSAGE_TYPES, Abort, Announce, GroupKey, Message, Nack, Result, Seat, Share
 from mpccsas.policy import Policy
 from mpccsas.sharing import bytes_source
-from mpccsas.vehicle import ParticipantMachine, VehicleMachine, leader
+from mpccsas.vehicle import ParticipantMachine, VehicleMachine
 from nodes.net import lifecycle, reports, topics, transcript, zconfig
 from nodes.net.keys import load
 from nodes.net.runtime import Item, NodeRuntime, run_loop
@@ -128,25 +128,28 @@ class ParticipantNode:
         if decoded is None:
             return
         sender, message = decoded
-        if isinstance(message, (Announce, Result, Abort)) and self.rt.roles.get(sender) != "base":
+        if isinstance(message, (Announce, Seat, Result, Abort)) and self.rt.roles.get(sender) != "base":
             self.rt.count("role", f"{type(message).__name__} from {sender}, a {self.rt.roles.get(sender)} node")
             return
-        if isinstance(message, Announce) and sender == self.base_id:
-            # Keys of everyone we exchange shares with, before the machine needs them (ids a
-            # signed announce names: worth a short wait; a stranger's frames never are).
-            peers = [*message.in_of(self.me), *dict(message.graph).get(self.me, ())]
-            if message.mask is not MaskMode.AFFINE and self.me in message.members:
-                # The group key: from the leader, or (as the leader) to every other member.
-                peers += list(message.members) if leader(message) == self.me else [leader(message)]
+        if isinstance(message, Seat) and sender == self.base_id and message.node == self.me:
+            # Keys of everyone we exchange shares with, before the machine needs them (ids our
+            # seat names: worth a short wait; a stranger's frames never are). The places are
+            # our out-neighbours and the leader (its group key); the leader's seat lists all.
+            peers = [*message.ins, *message.out, *(p.node for p in message.places), *message.members]
             missing = self.rt.ensure_keys(peers)
             if missing:
                 self.rt.log.warning("round %d: no certificate for %s", message.round_id, missing[:5])
-            if self.radio is not None and not self.radio.knows(message.epoch):
-                # The bridge's graph of this epoch and the announce travel separately: wait a
-                # little for the graph (without it the policy refuses the round).
-                self._held = (message, sender, item.t_wall, time.monotonic() + GRAPH_WAIT_S)
-                self.rt.query(topics.graph(self.rt.zone), "graph", "graph")  # a late joiner missed it
-                return
+        if (
+            isinstance(message, Announce)
+            and sender == self.base_id
+            and self.radio is not None
+            and not self.radio.knows(message.epoch)
+        ):
+            # The bridge's graph of this epoch and the announce travel separately: wait a
+            # little for the graph (without it the policy refuses the round).
+            self._held = (message, sender, item.t_wall, time.monotonic() + GRAPH_WAIT_S)
+            self.rt.query(topics.graph(self.rt.zone), "graph", "graph")  # a late joiner missed it
+            return
         self.feed(message, sender, item.t_wall)
 
     def _on_graph(self, item: Item) -> None:
@@ -250,6 +253,7 @@ def serve(args: argparse.Namespace, role: str, make_machine: MachineFactory, rad
             rt.subscribe(topics.share(args.zone, node.me), "share")
             rt.subscribe(topics.groupkey(args.zone, node.me), "groupkey")
             rt.subscribe(topics.nack(args.zone, node.me), "nack")
+            rt.subscribe(topics.seat(args.zone, node.me), "seat")
             node.v2v_loss = args.v2v_loss
             if radio is not None:
                 node.radio = radio

@@ -364,6 +364,7 @@ def _inject(args: argparse.Namespace) -> int:
         # Watch until one round has been seen whole (announce, a share to the victim, an aggregate,
         # the result) and a later round has been announced: its frames become stale replays.
         seen: dict[int, dict[Kind, tuple[bytes, Any]]] = {}
+        victim_seats: dict[int, Any] = {}
         sent_payloads: set[bytes] = set()
 
         def frames() -> Any:
@@ -376,6 +377,7 @@ def _inject(args: argparse.Namespace) -> int:
                     topics.result(zone),
                     topics.aggregate(zone),
                     topics.share(zone, victim),
+                    topics.seat(zone, victim),
                 ):
                     continue
                 try:
@@ -388,6 +390,9 @@ def _inject(args: argparse.Namespace) -> int:
                         continue
                     env, message = codec.decode_message(data)
                 except MpccsasError:
+                    continue
+                if env.kind is Kind.SEAT:
+                    victim_seats[message.round_id] = message  # its in-neighbours: whom to impersonate
                     continue
                 seen.setdefault(message.round_id, {})[env.kind] = (data, message)
                 yield message
@@ -402,7 +407,11 @@ def _inject(args: argparse.Namespace) -> int:
                     break
         stale = seen[old]
         current: Announce = seen[new][Kind.ANNOUNCE][1]
-        in_neighbour = current.in_of(victim)[0]
+        if new not in victim_seats:  # the victim's seat of the new round may trail its announce
+            for _ in frames():
+                if new in victim_seats:
+                    break
+        in_neighbour = victim_seats[new].ins[0]
         impostor = Identity.generate(in_neighbour)  # a real member's id, a key the CA never certified
 
         # The victim's real key, from its certificate, to seal to it.
@@ -459,7 +468,7 @@ def _inject(args: argparse.Namespace) -> int:
              signed(impostor, Aggregate(r, in_neighbour, zeros, BASE_ID, ad))),
             ("announce forged key", ann_key, TARGET_PARTICIPANTS, signed(fake_base, next_announce)),
             ("result forged key", res_key, TARGET_PARTICIPANTS,
-             signed(fake_base, Result(r, (0,), current.members, ad))),
+             signed(fake_base, Result(r, (0,), ad))),
             ("abort forged key", res_key, TARGET_PARTICIPANTS, signed(fake_base, Abort(r, "forged"))),
             ("share from a key not in the CA", share_key, TARGET_VICTIM, sealed_share(rogue, r)),
             ("aggregate from a key not in the CA", agg_key, TARGET_BASE,

@@ -32,7 +32,7 @@ from mpccsas.auth import Keyring
 from mpccsas.basestation import BaseStationMachine
 from mpccsas.binding import Binding
 from mpccsas.graph import Digraph
-from mpccsas.messages import Abort, Aggregate, Announce, GroupKey, Nack, Result, Share, Vector
+from mpccsas.messages import Abort, Aggregate, Announce, GroupKey, Nack, Result, Seat, Share, Vector
 from mpccsas.sharing import bytes_source
 from mpccsas.vehicle import DummyMachine, VehicleMachine
 from nodes.net import keys as keyfiles
@@ -90,8 +90,8 @@ class Targets:
         }  # fmt: skip
         self.tags = {
             "base": ("aggregate", "graph", "member"),
-            "vehicle": ("base", "share", "groupkey", "nack"),
-            "dummy": ("base", "share", "nack"),
+            "vehicle": ("base", "share", "groupkey", "nack", "seat"),
+            "dummy": ("base", "share", "nack", "seat"),
             "observer": ("report", "advice"),
             "bridge": ("report", "advice"),
         }
@@ -100,8 +100,10 @@ class Targets:
         self.genuine = self._genuine()
 
     def _genuine(self) -> list[bytes]:
-        (a,) = [m for m in BaseStationMachine("base", _zone_config().round, dummy_id="dummy").start_round(
-            IDS, Digraph.ring(IDS), 0.0) if isinstance(m, Announce)]  # fmt: skip
+        started = BaseStationMachine("base", _zone_config().round, dummy_id="dummy").start_round(
+            IDS, Digraph.ring(IDS), 0.0)  # fmt: skip
+        (a,) = [m for m in started if isinstance(m, Announce)]
+        seats = [m for m in started if isinstance(m, Seat)]
         ad = codec.announce_digest(a)
         rings = {n: Keyring(k.identity, self.rts["vehicle"].directory, ZONE) for n, k in self.keys.items()}
         vec = Vector.of(np.arange(8, dtype=np.uint64))
@@ -113,7 +115,8 @@ class Targets:
             rings[IDS[0]].pack(Nack(1, IDS[0], IDS[1], rings[IDS[0]].seal(
                 Binding("nack", ZONE, 1, IDS[0], IDS[1], ad), b""))),
             rings[IDS[0]].pack(Aggregate(1, IDS[0], vec, "base", ad)),
-            rings["base"].pack(Result(1, (2,), a.members, ad)), rings["base"].pack(Abort(1, "x")),
+            rings["base"].pack(Result(1, (2,), ad)), rings["base"].pack(Abort(1, "x")),
+            *(rings["base"].pack(seat) for seat in seats),
             reports.seal_advice(rings[IDS[0]], "launcher", 1, {"r": 1, "speed": 50.0, "idx": 2, "t": 0.0}),
             reports.seal_advice(rings[IDS[0]], "bridge", 1, {"r": 1, "speed": 50.0, "idx": 2, "t": 0.0}),
             reports.pack(self.keys["base"].identity, "report", ZONE,
@@ -142,6 +145,7 @@ def _key(tag: str, suffix: str) -> str:
         "share": f"share/{IDS[1]}",
         "groupkey": f"gkey/{IDS[1]}",
         "nack": f"nack/{IDS[1]}",
+        "seat": f"seat/{IDS[1]}",
         "member": f"member/{suffix}",
         "aggregate": "aggregate",
         "graph": "graph",

@@ -30,13 +30,17 @@ from mpccsas.auth import Keyring
 from mpccsas.basestation import BaseStationMachine
 from mpccsas.errors import MpccsasError
 from mpccsas.graph import Digraph
-from mpccsas.messages import Announce, MaskMode
+from mpccsas.messages import Announce, MaskMode, Seat
 from nodes.net import keys as keyfiles
 from nodes.net import lifecycle, topics, zconfig
 from nodes.net.zone_config import load as load_zone
 from nodes.roles.topology import build_graph
 
 LISTEN_S = 1.5
+
+
+Round = tuple[Announce, list[Seat]]
+"""An announce and the seats that go with it."""
 
 
 def _emit(event: str, **fields: Any) -> None:
@@ -76,30 +80,37 @@ def main(argv: list[str] | None = None) -> int:
         ring = Keyring(keys.identity, _directory_with_self(keys), z)
         machine = BaseStationMachine("base", zone.round, dummy_id="dummy", first_round=time.time_ns() // 1_000_000)
 
-        def announce(names: list[str], graph: Digraph) -> Announce:
-            (a,) = [m for m in machine.start_round(names, graph, time.monotonic()) if isinstance(m, Announce)]
-            return a
+        def announce(names: list[str], graph: Digraph) -> Round:
+            out = machine.start_round(names, graph, time.monotonic())
+            (a,) = [m for m in out if isinstance(m, Announce)]
+            return a, [m for m in out if isinstance(m, Seat)]
+
+        def cheat(r: Round, **changes: Any) -> Round:
+            """The same roster (so the seats still prove themselves), other terms."""
+            return dataclasses.replace(r[0], **changes), r[1]
 
         honest_graph = build_graph(ids, zone.graph, machine.next_round_id, None)
-        attacks: list[tuple[str, Announce]] = []
+        attacks: list[tuple[str, Round]] = []
         lone = announce(ids[:1], Digraph.from_edges(ids[:1], {}))
         attacks.append(("one member, public mask 1x+0",
-                        dataclasses.replace(lone, mask=MaskMode.AFFINE, affine_a=1.0, affine_b=0.0)))  # fmt: skip
+                        cheat(lone, mask=MaskMode.AFFINE, affine_a=1.0, affine_b=0.0)))  # fmt: skip
         honest = announce(ids, honest_graph)
-        attacks.append(
-            ("mask downgrade", dataclasses.replace(honest, mask=MaskMode.AFFINE, affine_a=1.0, affine_b=0.0))
-        )
+        attacks.append(("mask downgrade", cheat(honest, mask=MaskMode.AFFINE, affine_a=1.0, affine_b=0.0)))
         attacks.append(("every member shares only with the dummy",
                         announce(ids, Digraph.from_edges(ids, {v: [] for v in ids}))))  # fmt: skip
         probe = announce(ids, build_graph(ids, zone.graph, machine.next_round_id, None))
-        attacks.append(("2-point grid", dataclasses.replace(probe, grid_m=2, grid_lo_kmh=70.0, grid_hi_kmh=71.0)))
+        attacks.append(("2-point grid", cheat(probe, grid_m=2, grid_lo_kmh=70.0, grid_hi_kmh=71.0)))
         probe = announce(ids, build_graph(ids, zone.graph, machine.next_round_id, None))
-        attacks.append(("cost_bound probe", dataclasses.replace(probe, cost_bound=512.0)))
+        attacks.append(("cost_bound probe", cheat(probe, cost_bound=512.0)))
         edited = {v: [ids[i - 1]] for i, v in enumerate(ids)}  # the ring reversed: no member's configured edge
         attacks.append(("graph edit", announce(ids, Digraph.from_edges(ids, edited))))
         attacks.append(("honest control", announce(ids, build_graph(ids, zone.graph, machine.next_round_id, None))))
-        for name, a in attacks:
+        for name, (a, seats) in attacks:
             session.put(topics.announce(z), ring.pack(a), congestion_control=zenoh.CongestionControl.BLOCK)
+            for seat in seats:
+                session.put(
+                    topics.seat(z, seat.node), ring.pack(seat), congestion_control=zenoh.CongestionControl.BLOCK
+                )
             counts = {"share": 0, "aggregate": 0}
             until = time.monotonic() + LISTEN_S
             while (left := until - time.monotonic()) > 0:

@@ -24,7 +24,9 @@ from mpccsas.messages import (
     Kind,
     MaskMode,
     Message,
+    Place,
     Result,
+    Seat,
     Share,
     Vector,
 )
@@ -32,10 +34,10 @@ from mpccsas.messages import (
 
 def announce(**over: object) -> Announce:
     fields: dict[str, object] = dict(
-        round_id=3, zone="z", base="base", members=("a", "b"), graph=(("a", ("b",)), ("b", ("a",))),
-        dummy=None, grid_lo_kmh=5.0, grid_hi_kmh=140.0, grid_m=10, arithmetic=Arithmetic.RING,
-        frac_bits=16, mask=MaskMode.AFFINE, affine_a=2.0, affine_b=10.0, timeout_s=1.0, epoch=0,
-        cost_bound=1e6,
+        round_id=3, zone="z", base="base", n_members=2, leader="a", members_digest=bytes(32),
+        roster=bytes(range(32)), n_contributors=2, dummy=None, grid_lo_kmh=5.0, grid_hi_kmh=140.0, grid_m=10,
+        arithmetic=Arithmetic.RING, frac_bits=16, mask=MaskMode.AFFINE, affine_a=2.0, affine_b=10.0, timeout_s=1.0,
+        epoch=0, cost_bound=1e6,
     )  # fmt: skip
     fields.update(over)
     return Announce(**fields)  # type: ignore[arg-type]
@@ -48,8 +50,9 @@ SAMPLES: list[Message] = [
     Share(3, "a", "b", b"\x01" * 40),
     Aggregate(3, "a", Vector.of(np.arange(10, dtype=np.uint64)), "base", AD),
     Aggregate(3, "a", Vector.of(np.linspace(0, 1, 10)), "base", AD),
-    Result(3, (4,), ("a", "b"), AD),
+    Result(3, (4,), AD),
     Abort(3, "member left"),
+    Seat(3, "a", 0, ("b",), ("b",), (bytes(32),), (Place(1, "b", bytes(32), (bytes(32),)),), ("a", "b")),
 ]
 
 
@@ -116,8 +119,17 @@ def test_rejects_wrong_dtype_and_length() -> None:
 
 def test_rejects_semantically_invalid_announce() -> None:
     a = _body(SAMPLES[0])
-    with pytest.raises(CodecError, match="out-degree 0"):
-        codec.decode_message(_frame("announce", {**a, "g": {"a": ["b"], "b": []}}))
+    with pytest.raises(CodecError, match="contributors"):
+        codec.decode_message(_frame("announce", {**a, "nc": 5}))
+    with pytest.raises(CodecError, match="32 bytes"):
+        codec.decode_message(_frame("announce", {**a, "ro": b"short"}))
+    seat = _body(SAMPLES[-1])
+    with pytest.raises(CodecError, match="digests"):
+        codec.decode_message(_frame("seat", {**seat, "path": [b"x"] * 3}))
+    with pytest.raises(CodecError, match="own neighbour"):
+        codec.decode_message(_frame("seat", {**seat, "out": ["a"]}))
+    with pytest.raises(CodecError, match="index, node"):
+        codec.decode_message(_frame("seat", {**seat, "pl": [[1, "b"]]}))
     with pytest.raises(CodecError, match=r"a > 0"):
         codec.decode_message(_frame("announce", {**a, "a": -1.0}))
 

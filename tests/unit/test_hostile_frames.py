@@ -24,12 +24,14 @@ from mpccsas.errors import AuthError, CodecError
 from mpccsas.fakelink import make_keyrings
 from mpccsas.graph import Digraph
 from mpccsas.grid import SpeedGrid
-from mpccsas.messages import Abort, Aggregate, Announce, Result, Share, Vector
+from mpccsas.messages import Abort, Aggregate, Announce, Result, Seat, Share, Vector
 
 IDS = ["a", "b", "c"]
 RINGS = make_keyrings([*IDS, "base"], np.random.default_rng(7), zone="z")
 BASE = BaseStationMachine("base", RoundParams(zone="z", grid=SpeedGrid(5, 140, 8)))
-(ANNOUNCE,) = [m for m in BASE.start_round(IDS, Digraph.ring(IDS), 0.0) if isinstance(m, Announce)]
+_STARTED = BASE.start_round(IDS, Digraph.ring(IDS), 0.0)
+(ANNOUNCE,) = [m for m in _STARTED if isinstance(m, Announce)]
+SEAT = next(m for m in _STARTED if isinstance(m, Seat))
 AD = codec.announce_digest(ANNOUNCE)
 VEC = Vector.of(np.arange(8, dtype=np.uint64))
 
@@ -40,7 +42,8 @@ def _genuine() -> list[bytes]:
         RINGS["base"].pack(ANNOUNCE),
         RINGS["a"].pack(share),
         RINGS["a"].pack(Aggregate(1, "a", VEC, "base", AD)),
-        RINGS["base"].pack(Result(1, (3,), ANNOUNCE.members, AD)),
+        RINGS["base"].pack(Result(1, (3,), AD)),
+        RINGS["base"].pack(SEAT),
         RINGS["base"].pack(Abort(1, "x")),
     ]
 

@@ -17,7 +17,7 @@ from mpccsas.events import Refused
 from mpccsas.fakelink import FakeLink, make_keyrings
 from mpccsas.graph import Digraph
 from mpccsas.grid import SpeedGrid
-from mpccsas.messages import Announce, Arithmetic, MaskMode, Share
+from mpccsas.messages import Announce, Arithmetic, MaskMode, Seat, Share
 from mpccsas.optimum import grid_optimum
 from mpccsas.policy import Policy
 from mpccsas.sharing import numpy_source
@@ -42,11 +42,18 @@ def build(params: RoundParams, policy: Policy = POLICY, fleet=FLEET):  # type: i
     return FakeLink(base, krs, parts), parts  # type: ignore[arg-type]
 
 
-def shares_sent(parts, announce: Announce) -> dict[str, object]:  # type: ignore[no-untyped-def]
-    """What each vehicle does with ``announce``: its Refused reason, or the shares it sends."""
+def start(base: BaseStationMachine, ids: list[str], graph: Digraph, epoch: int = 0) -> tuple[Announce, dict[str, Seat]]:
+    out = base.start_round(ids, graph, 0.0, epoch=epoch)
+    (a,) = [m for m in out if isinstance(m, Announce)]
+    return a, {m.node: m for m in out if isinstance(m, Seat)}
+
+
+def shares_sent(parts, announce: Announce, seats: dict[str, Seat]) -> dict[str, object]:  # type: ignore[no-untyped-def]
+    """What each vehicle does with ``announce`` and its seat: its Refused reason, or the shares
+    it sends."""
     out = {}
     for v in IDS:
-        outputs = parts[v].handle(announce, 0.0, "base")
+        outputs = [*parts[v].handle(announce, 0.0, "base"), *parts[v].handle(seats[v], 0.0, "base")]
         refused = [o for o in outputs if isinstance(o, Refused)]
         out[v] = refused[0].reason if refused else [o for o in outputs if isinstance(o, Share)]
     return out
@@ -70,38 +77,45 @@ def test_an_honest_round_passes_the_policy() -> None:
 )
 def test_a_cheating_announce_is_refused_by_every_member(cheat: dict[str, object], reason: str) -> None:
     link, parts = build(HONEST)
-    (honest,) = [m for m in link.base.start_round(IDS, Digraph.ring(IDS), 0.0) if isinstance(m, Announce)]
+    honest, seats = start(link.base, IDS, Digraph.ring(IDS))
     cheating = dataclasses.replace(honest, **cheat)  # type: ignore[arg-type]
-    assert shares_sent(parts, cheating) == dict.fromkeys(IDS, reason)
+    assert shares_sent(parts, cheating, seats) == dict.fromkeys(IDS, reason)
 
 
 def test_a_one_member_round_is_refused() -> None:
     link, parts = build(HONEST)
-    (a,) = [m for m in link.base.start_round(IDS[:1], Digraph.from_edges(IDS[:1], {}), 0.0) if isinstance(m, Announce)]
-    assert a.members == (IDS[0],) and a.out_of(IDS[0]) == ("dummy",)
-    assert parts[IDS[0]].handle(a, 0.0, "base") == [Refused(a.round_id, "members")]
+    a, seats = start(link.base, IDS[:1], Digraph.from_edges(IDS[:1], {}))
+    assert a.n_members == 1 and seats[IDS[0]].out == ("dummy",)
+    assert parts[IDS[0]].handle(a, 0.0, "base") == []
+    assert parts[IDS[0]].handle(seats[IDS[0]], 0.0, "base") == [Refused(a.round_id, "members")]
 
 
 def test_a_graph_where_every_member_shares_only_with_the_dummy_is_refused() -> None:
     link, parts = build(HONEST)
     sinks = Digraph.from_edges(IDS, {v: [] for v in IDS})  # the base attaches the dummy to every sink
-    (a,) = [m for m in link.base.start_round(IDS, sinks, 0.0) if isinstance(m, Announce)]
-    assert all(a.out_of(v) == ("dummy",) for v in IDS)
-    assert shares_sent(parts, a) == dict.fromkeys(IDS, "out_neighbours")
+    a, seats = start(link.base, IDS, sinks)
+    assert all(seats[v].out == ("dummy",) for v in IDS)
+    assert shares_sent(parts, a, seats) == dict.fromkeys(IDS, "out_neighbours")
 
 
 def test_a_graph_the_members_source_does_not_confirm_is_refused() -> None:
     """The base edits the graph: the vehicle's own source of truth (here: the ring the zone's
     configuration implies) disagrees, so it refuses."""
 
-    def ring_check(a: Announce) -> str | None:
-        expected = Digraph.ring(list(a.members))
-        return None if all(set(a.out_of(v)) == set(expected.out[v]) for v in a.members) else "graph"
+    from nodes.net.zone_config import GraphConfig
+    from nodes.roles.topology import graph_check
+
+    checks = {v: graph_check(GraphConfig("ring"), v) for v in IDS}
+
+    def ring_check(a: Announce, seat: Seat) -> str | None:
+        check = checks[seat.node]
+        assert check is not None
+        return check(a, seat)
 
     link, parts = build(HONEST, dataclasses.replace(POLICY, graph_check=ring_check))
     edited = Digraph.from_edges(IDS, {v: [u for u in IDS if u != v][:1] for v in IDS})
-    (a,) = [m for m in link.base.start_round(IDS, edited, 0.0) if isinstance(m, Announce)]
-    assert "graph" in shares_sent(parts, a).values()
+    a, seats = start(link.base, IDS, edited)
+    assert "graph" in shares_sent(parts, a, seats).values()
     outcome = link.run_round(IDS, Digraph.ring(IDS))
     assert not outcome.refused and outcome.decided is not None
 
@@ -129,9 +143,10 @@ def test_in_the_bridge_topology_a_vehicle_shares_only_with_cars_the_bridge_says_
 
     radio = RadioTruth(IDS[0])
     link, _ = build(HONEST)
-    (a,) = [m for m in link.base.start_round(IDS, Digraph.ring(IDS), 0.0, epoch=7) if isinstance(m, Announce)]
-    assert radio.check(a) == "graph_unknown"  # no signed graph of epoch 7 yet
+    a, seats = start(link.base, IDS, Digraph.ring(IDS), epoch=7)
+    seat = seats[IDS[0]]
+    assert radio.check(a, seat) == "graph_unknown"  # no signed graph of epoch 7 yet
     radio.add(7, {IDS[0]: [IDS[2]]})  # the bridge: IDS[0] hears only IDS[2], not its ring successor
-    assert radio.check(a) == "graph"
+    assert radio.check(a, seat) == "graph"
     radio.add(7, {IDS[0]: [IDS[1], IDS[2]]})
-    assert radio.check(a) is None
+    assert radio.check(a, seat) is None

@@ -26,6 +26,7 @@ from mpccsas.messages import (
     MaskMode,
     Nack,
     Result,
+    Seat,
     Share,
     Vector,
 )
@@ -46,6 +47,27 @@ def build(fleet, params, seed=0, dummy=True, shuffle=True):  # type: ignore[no-u
         parts["dummy"] = DummyMachine("dummy", "base", krs["dummy"])  # type: ignore[assignment]
     base = BaseStationMachine("base", params, dummy_id="dummy" if dummy else None)
     return FakeLink(base, krs, parts, shuffle=rng if shuffle else None), base, parts  # type: ignore[arg-type]
+
+
+SEATS: dict[int, dict[str, Seat]] = {}
+"""Every seat the tests' base stations handed out, by round: ``enter`` delivers a machine's."""
+
+
+def _start(base: BaseStationMachine, ids: list[str], graph: Digraph, now: float) -> Announce:
+    """Start a round; its announce (the seats are kept in SEATS)."""
+    out = base.start_round(ids, graph, now)
+    (a,) = [m for m in out if isinstance(m, Announce)]
+    SEATS[a.round_id] = {m.node: m for m in out if isinstance(m, Seat)}
+    return a
+
+
+def enter(machine, a: Announce, now: float = 0.0) -> list:  # type: ignore[no-untyped-def]
+    """Hand ``machine`` the announce and then its seat (if it has one), as the base station does."""
+    out = list(machine.handle(a, now, "base"))
+    seat = SEATS.get(a.round_id, {}).get(machine.node_id)
+    if seat is not None:
+        out += machine.handle(seat, now, "base")
+    return out
 
 
 def random_fleet(rng: np.random.Generator, n: int):  # type: ignore[no-untyped-def]
@@ -131,7 +153,7 @@ def test_a_group_key_from_anyone_but_the_leader_is_refused() -> None:
     link, base, parts = build(fleet, RoundParams(mask=MaskMode.GROUP), dummy=False)
     a = _announce_for(base, ids)
     victim, impostor = ids[2], ids[1]  # ids[0] is the leader
-    parts[victim].handle(a, 0.0, "base")
+    enter(parts[victim], a, 0.0)
     assert parts[victim].phase is Phase.AWAITING_KEY
     bound = Binding("groupkey", a.zone, a.round_id, impostor, victim, codec.announce_digest(a))
     forged = GroupKey(a.round_id, impostor, victim, link.keyrings[impostor].seal(bound, bytes(32)))
@@ -159,9 +181,8 @@ def test_member_left_aborts_and_rerun_without_it_is_correct() -> None:
 def test_deadlines_abort_on_both_sides() -> None:
     fleet = [("a", TABLE_I["R004"]), ("b", TABLE_I["R005"])]
     _, base, parts = build(fleet, RoundParams(timeout_s=1.0), dummy=False)
-    [announce] = base.start_round(["a", "b"], Digraph.ring(["a", "b"]), 10.0)
-    assert isinstance(announce, Announce)
-    parts["a"].handle(announce, 10.0, "base")
+    announce = _start(base, ["a", "b"], Digraph.ring(["a", "b"]), 10.0)
+    enter(parts["a"], announce, 10.0)
     assert parts["a"].tick(10.05) == []
     # Half way to the deadline a still waits for b's share: it asks b again, it does not give up.
     [nack] = parts["a"].tick(10.5)
@@ -173,8 +194,7 @@ def test_deadlines_abort_on_both_sides() -> None:
 
 
 def _announce_for(base: BaseStationMachine, ids: list[str]) -> Announce:
-    [a] = [m for m in base.start_round(ids, Digraph.ring(ids), 0.0) if isinstance(m, Announce)]
-    return a
+    return _start(base, ids, Digraph.ring(ids), 0.0)
 
 
 def test_stale_duplicate_and_foreign_messages() -> None:
@@ -182,34 +202,34 @@ def test_stale_duplicate_and_foreign_messages() -> None:
     _, base, parts = build(fleet, RoundParams(), dummy=False)
     a1 = _announce_for(base, ["a", "b"])
     va = parts["a"]
-    out = va.handle(a1, 0.0, "base")
+    out = enter(va, a1, 0.0)
     assert va.handle(a1, 0.0, "base") == []  # exact duplicate ignored
     a2 = _announce_for(base, ["a", "b"])
-    va.handle(a2, 0.0, "base")
+    enter(va, a2, 0.0)
     with pytest.raises(RemoteProtocolError, match="stale"):
         va.handle(a1, 0.0, "base")
     share = next(m for m in out if isinstance(m, Share))
-    parts["b"].handle(a2, 0.0, "base")
+    enter(parts["b"], a2, 0.0)
     with pytest.raises(RemoteProtocolError, match="stale"):
         parts["b"].handle(share, 0.0, "a")
     with pytest.raises(RemoteProtocolError, match="not from the base"):
-        va.handle(Result(a2.round_id, (0,), a2.members, codec.announce_digest(a2)), 0.0, "b")
+        va.handle(Result(a2.round_id, (0,), codec.announce_digest(a2)), 0.0, "b")
 
 
 def test_early_share_is_buffered_until_its_announce() -> None:
     fleet = [("a", TABLE_I["R004"]), ("b", TABLE_I["R005"])]
     _, base, parts = build(fleet, RoundParams(), dummy=False)
     a = _announce_for(base, ["a", "b"])
-    share_from_a = next(m for m in parts["a"].handle(a, 0.0, "base") if isinstance(m, Share))
+    share_from_a = next(m for m in enter(parts["a"], a, 0.0) if isinstance(m, Share))
     assert parts["b"].handle(share_from_a, 0.0, "a") == []  # before b saw the announce
-    out_b = parts["b"].handle(a, 0.0, "base")
+    out_b = enter(parts["b"], a, 0.0)
     assert any(isinstance(m, Aggregate) for m in out_b)
 
 
 def _drive(machine, phase, a: Announce, krs, *, dummy: bool = False):  # type: ignore[no-untyped-def]
     """Bring ``machine`` to ``phase`` in round ``a``; return a fresh, valid message of each kind."""
     me = machine.node_id
-    sender = a.in_of(me)[0]
+    sender = SEATS[a.round_id][me].ins[0]
     vec = Vector.of(np.zeros(a.grid_m, np.uint64))
     ad = codec.announce_digest(a)
 
@@ -218,11 +238,11 @@ def _drive(machine, phase, a: Announce, krs, *, dummy: bool = False):  # type: i
         return Share(a.round_id, sender, me, krs[sender].seal(bound, codec.encode_vector(vec)))
 
     if phase is not Phase.IDLE:
-        machine.handle(a, 0.0, "base")
+        enter(machine, a, 0.0)
     if phase in (Phase.AWAITING_RESULT, Phase.DONE):
         machine.handle(share(), 0.0, sender)
     if phase is Phase.DONE:
-        machine.handle(Result(a.round_id, (1,), a.members, ad), 0.0, "base")
+        machine.handle(Result(a.round_id, (1,), ad), 0.0, "base")
     if phase is Phase.ABORTED:
         machine.handle(Abort(a.round_id, "x"), 0.0, "base")
     import dataclasses
@@ -233,7 +253,7 @@ def _drive(machine, phase, a: Announce, krs, *, dummy: bool = False):  # type: i
         "announce": fresh_announce,
         "share": share(),
         "aggregate": Aggregate(a.round_id, sender, vec, "base", ad),
-        "result": Result(a.round_id, (2,), a.members, ad),
+        "result": Result(a.round_id, (2,), ad),
         "abort": Abort(a.round_id, "y"),
     }
 
@@ -248,8 +268,7 @@ def test_participant_phase_message_matrix(role: str, phase: Phase, kind: str) ->
     krs = make_keyrings([*ids, "base", "dummy"], rng)
     base = BaseStationMachine("base", RoundParams(grid=SpeedGrid(5, 140, 8)), dummy_id="dummy")
     # a -> b -> c, c is a sink and gets the dummy
-    [a] = [m for m in base.start_round(ids, Digraph.from_edges(ids, {"a": ["b"], "b": ["c"]}), 0.0)
-           if isinstance(m, Announce)]  # fmt: skip
+    a = _start(base, ids, Digraph.from_edges(ids, {"a": ["b"], "b": ["c"]}), 0.0)
     machine = (VehicleMachine("b", "base", TABLE_I["R004"], krs["b"], numpy_source(rng)) if role == "vehicle"
                else DummyMachine("dummy", "base", krs["dummy"]))  # fmt: skip
     msgs = _drive(machine, phase, a, krs)
@@ -283,7 +302,7 @@ def test_base_phase_message_matrix(phase: Phase, kind: str) -> None:
         "announce": a or _announce_for(BaseStationMachine("base", RoundParams()), ids),
         "share": Share(rid, "a", "base", b"x"),
         "aggregate": Aggregate(rid, "a", Vector.of(np.ones(8, np.uint64)), "base", ad),
-        "result": Result(rid, (0,), tuple(ids), ad),
+        "result": Result(rid, (0,), ad),
         "abort": Abort(rid, "x"),
     }
     before = base.snapshot()
@@ -346,11 +365,10 @@ def test_nacks_are_bound_to_their_round_and_bounded() -> None:
     fleet = [(f"{t}-1", TABLE_I[t]) for t in list(TABLE_I)[:3]]
     ids = [v for v, _ in fleet]
     link, base, parts = build(fleet, RoundParams(), dummy=False, shuffle=False)
-    [announce] = base.start_round(ids, Digraph.ring(ids), 0.0)
-    assert isinstance(announce, Announce)
+    announce = _start(base, ids, Digraph.ring(ids), 0.0)
     a, b, c = ids  # ring a -> b -> c -> a
-    out_a = parts[a].handle(announce, 0.0, "base")
-    parts[b].handle(announce, 0.0, "base")
+    out_a = enter(parts[a], announce, 0.0)
+    enter(parts[b], announce, 0.0)
     [share] = [m for m in out_a if isinstance(m, Share)]
     [nack] = [m for m in parts[b].tick(0.3) if isinstance(m, Nack)]
     assert nack.recipient == a
@@ -439,20 +457,20 @@ def test_a_forged_early_share_cannot_take_the_real_ones_place() -> None:
     fleet = [("a", TABLE_I["R004"]), ("b", TABLE_I["R005"])]
     link, base, parts = build(fleet, RoundParams(), dummy=False)
     a = _announce_for(base, ["a", "b"])
-    real = next(m for m in parts["a"].handle(a, 0.0, "base") if isinstance(m, Share))
+    real = next(m for m in enter(parts["a"], a, 0.0) if isinstance(m, Share))
     bound = Binding("share", a.zone, a.round_id, "dummy", "b", codec.announce_digest(a))
     forged = Share(a.round_id, "a", "b", link.keyrings["dummy"].seal(bound, b"\x00" * 40))
     with pytest.raises(RemoteProtocolError, match="early share rejected"):
         parts["b"].handle(forged, 0.0, "a")  # before b saw the announce
     assert parts["b"].handle(real, 0.0, "a") == []  # the real one is still buffered
-    assert any(isinstance(m, Aggregate) for m in parts["b"].handle(a, 0.0, "base"))
+    assert any(isinstance(m, Aggregate) for m in enter(parts["b"], a, 0.0))
 
 
 def test_the_bases_abort_after_our_own_deadline_is_accepted_quietly() -> None:
     fleet = [("a", TABLE_I["R004"]), ("b", TABLE_I["R005"])]
     _, base, parts = build(fleet, RoundParams(timeout_s=1.0), dummy=False)
     a = _announce_for(base, ["a", "b"])
-    parts["a"].handle(a, 0.0, "base")
+    enter(parts["a"], a, 0.0)
     assert isinstance(parts["a"].tick(2.0)[0], RoundFailed)
     assert parts["a"].handle(Abort(a.round_id, "deadline passed"), 2.1, "base") == []
     assert parts["a"].handle(Abort(a.round_id, "deadline passed"), 2.2, "base") == []  # a repeat
@@ -469,10 +487,10 @@ def test_reflected_shares_never_change_the_advice() -> None:
     for seed in range(5):
         _, base, parts = build(fleet, RoundParams(), seed=seed, dummy=False, shuffle=False)
         complete = Digraph.from_edges(ids, {v: [u for u in ids if u != v] for v in ids})
-        (a,) = [m for m in base.start_round(ids, complete, 0.0) if isinstance(m, Announce)]
+        a = _start(base, ids, complete, 0.0)
         shares: list[Share] = []
         for v in ids:
-            shares += [m for m in parts[v].handle(a, 0.0, "base") if isinstance(m, Share)]
+            shares += [m for m in enter(parts[v], a, 0.0) if isinstance(m, Share)]
         refused = 0
         aggregates: list[Aggregate] = []
         for s in shares:
@@ -497,10 +515,10 @@ def test_an_early_share_of_the_first_round_is_kept_whatever_its_id() -> None:
     krs = make_keyrings(["a", "b", "base"], rng)
     parts = {v: VehicleMachine(v, "base", m, krs[v], numpy_source(rng)) for v, m in fleet}
     base = BaseStationMachine("base", RoundParams(), first_round=1_797_393_084_112)
-    (a,) = [m for m in base.start_round(["a", "b"], Digraph.ring(["a", "b"]), 0.0) if isinstance(m, Announce)]
-    share = next(m for m in parts["a"].handle(a, 0.0, "base") if isinstance(m, Share))
+    a = _start(base, ["a", "b"], Digraph.ring(["a", "b"]), 0.0)
+    share = next(m for m in enter(parts["a"], a, 0.0) if isinstance(m, Share))
     assert parts["b"].handle(share, 0.0, "a") == []
-    assert any(isinstance(m, Aggregate) for m in parts["b"].handle(a, 0.0, "base"))
+    assert any(isinstance(m, Aggregate) for m in enter(parts["b"], a, 0.0))
 
 
 @pytest.mark.parametrize("topology", ["ring", "complete"])
@@ -512,10 +530,10 @@ def test_the_base_names_the_member_that_withheld_its_shares(topology: str) -> No
         else Digraph.from_edges(ids, {v: [u for u in ids if u != v] for v in ids})
     )
     base = BaseStationMachine("base", RoundParams(grid=SpeedGrid(5, 140, 8)))
-    (a,) = [m for m in base.start_round(ids, graph, 0.0) if isinstance(m, Announce)]
+    a = _start(base, ids, graph, 0.0)
     ad = codec.announce_digest(a)
     withholder = "b"
-    waiting = set(a.out_of(withholder))  # its out-neighbours never get its share
+    waiting = set(SEATS[a.round_id][withholder].out)  # its out-neighbours never get its share
     for v in ids:
         if v not in waiting:
             base.handle(Aggregate(a.round_id, v, Vector.of(np.zeros(8, np.uint64)), "base", ad), 0.0, v)
@@ -532,7 +550,7 @@ def test_a_member_that_keeps_its_aggregate_back_cannot_get_others_named() -> Non
     ids = ["a", "b", "c", "d"]
     base = BaseStationMachine("base", RoundParams(grid=SpeedGrid(5, 140, 8)))
     everyone = {v: [u for u in ids if u != v] for v in ids}
-    (a,) = [m for m in base.start_round(ids, Digraph.from_edges(ids, everyone), 0.0) if isinstance(m, Announce)]
+    a = _start(base, ids, Digraph.from_edges(ids, everyone), 0.0)
     ad = codec.announce_digest(a)
     for v in ("a", "b", "d"):
         base.handle(Aggregate(a.round_id, v, Vector.of(np.zeros(8, np.uint64)), "base", ad), 0.0, v)
