@@ -62,7 +62,7 @@ WAITING = (Phase.AWAITING_KEY, Phase.SHARING)
 """Phases in which a member waits for its peers' shares or key (and nacks them when late)."""
 RESEND_FRACTION = 0.125
 """Default ``resend_s`` as a fraction of the announced timeout: seven nacks fit in a round."""
-RESEND_MIN_S = 0.02
+RESEND_MIN_S = 0.05
 WAIT_SAMPLES = 16
 MAX_EARLY_SEATS = 4
 """Seats kept per round before its announce, and rounds kept (a forged one must not take the
@@ -248,15 +248,15 @@ class ParticipantMachine:
         return []
 
     def _resend_after(self, a: Announce) -> float:
-        """``resend_s`` if set; else three times the median of how long our recent rounds'
-        shares took to arrive (a radio that loses frames is rarely slow: waiting three typical
+        """``resend_s`` if set; else four times the median of how long our recent rounds'
+        shares took to arrive (a radio that loses frames is rarely slow: waiting four typical
         round trips tells a loss from a late peer), within [RESEND_MIN_S, timeout / 8]."""
         if self.resend_s is not None:
             return self.resend_s
         cap = a.timeout_s * RESEND_FRACTION
         if len(self._waits) < 3:
             return cap
-        return min(max(3.0 * statistics.median(self._waits), RESEND_MIN_S), cap)
+        return min(max(4.0 * statistics.median(self._waits), RESEND_MIN_S), cap)
 
     def _owed(self, r: _Round) -> list[str]:
         """Who still owes us a share (or, while we wait for it, the group key)."""

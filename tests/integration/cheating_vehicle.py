@@ -1,7 +1,7 @@
 """A member that cheats, as a real vehicle process: ``python -m tests.integration.cheating_vehicle``.
 
 ``--mode withhold``: keeps its member token and takes every announce, but never sends a share
-(its out-neighbours wait in vain). ``--mode liar``: takes part, but adds ``-2^63`` to the ring
+(its out-neighbours wait in vain, and nack it in vain). ``--mode liar``: takes part, but adds ``-2^63`` to the ring
 vector it keeps at the wire position of the slowest speed (it knows the group secret, so it
 knows the permutation): the aggregate's minimum lands there and the round's advice is 5 km/h.
 Everything else is the real vehicle node (nodes/roles/vehicle.py), options included.
@@ -33,7 +33,9 @@ from nodes.roles.models import resolve_model
 
 class Withholder(VehicleMachine):
     def _share(self, r: _Round, key: bytes | None) -> list[Output]:
-        return [o for o in super()._share(r, key) if not isinstance(o, Share)]
+        out = [o for o in super()._share(r, key) if not isinstance(o, Share)]
+        r.sent.clear()  # and it answers no nack either
+        return out
 
 
 class Liar(VehicleMachine):

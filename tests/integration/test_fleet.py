@@ -207,9 +207,10 @@ def test_case1_as_processes_gives_the_in_process_advice(procs: ProcSet, run: Fle
         assert close(rec["advised_speed_kmh"], expected), rec
         assert close(rec["oracle_speed_kmh"], expected), rec
         assert rec["dummy_used"] is False  # a ring has no sinks
-        # One share per ring edge (counted from the advice of those who adopted it), each at
-        # least the M ring elements it carries (8 bytes each); one aggregate per member.
-        assert 1 <= rec["messages"]["shares"] <= 6 and rec["messages"]["aggregates"] == 6, rec
+        # One share per ring edge (counted from the advice of those who adopted it), and on a
+        # busy machine a resend or two that a nack asked for; each at least the M ring elements
+        # it carries (8 bytes each); one aggregate per member.
+        assert 1 <= rec["messages"]["shares"] <= 12 and rec["messages"]["aggregates"] == 6, rec
         assert rec["bytes"]["shares"] / rec["messages"]["shares"] >= 8 * GRID.m, rec
         assert rec["bytes"]["aggregates"] > 0 and rec["bytes"]["control"] > 0, rec
     assert [r["round"] for r in rounds] == sorted(r["round"] for r in rounds)
