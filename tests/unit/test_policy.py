@@ -150,3 +150,30 @@ def test_in_the_bridge_topology_a_vehicle_shares_only_with_cars_the_bridge_says_
     assert radio.check(a, seat) == "graph"
     radio.add(7, {IDS[0]: [IDS[1], IDS[2]]})
     assert radio.check(a, seat) is None
+
+
+@pytest.mark.parametrize("topology", ["ring", "random-out", "complete"])
+def test_every_honest_seat_passes_its_topology_check_and_an_edited_one_does_not(topology: str) -> None:
+    """A member checks its seat's out-neighbours against the zone's topology by the roster
+    places its seat proves, without the member list."""
+    from nodes.net.zone_config import GraphConfig
+    from nodes.roles.topology import build_graph, graph_check
+
+    cfg = GraphConfig(topology, 3, 5)
+    ids = sorted(f"v{i:02d}" for i in range(12))
+    base = BaseStationMachine("base", HONEST, dummy_id="dummy")
+    a, seats = start(base, ids, build_graph(ids, cfg, base.next_round_id, None))
+    for v in ids:
+        check = graph_check(cfg, v)
+        assert check is not None and check(a, seats[v]) is None, v
+    # the base swaps one member's out-neighbour for another member (with that one's real
+    # place), or in a complete graph leaves one out
+    victim, seat = ids[4], seats[ids[4]]
+    strangers = [u for u in ids if u != victim and u not in seat.out]
+    if strangers:
+        place = next(p for s in seats.values() for p in s.places if p.node == strangers[0])
+        edited = dataclasses.replace(seat, out=(strangers[0], *seat.out[1:]), places=(place, *seat.places[1:]))
+    else:
+        edited = dataclasses.replace(seat, out=seat.out[1:], places=seat.places[1:])
+    check = graph_check(cfg, victim)
+    assert check is not None and check(a, edited) == "graph"

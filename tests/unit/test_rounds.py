@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections import deque
 
 import numpy as np
@@ -580,3 +581,85 @@ def test_the_resend_interval_follows_how_long_shares_take() -> None:
         lost += sum(outcome.lost_by_kind.values())
         assert outcome.ended_at - (start + k) < 2.0 * RESEND_FRACTION
     assert lost > 0
+
+
+def _seated(mask: MaskMode = MaskMode.AFFINE):  # type: ignore[no-untyped-def]
+    fleet = [(f"{t}-1", TABLE_I[t]) for t in list(TABLE_I)[:4]]
+    ids = sorted(v for v, _ in fleet)
+    link, base, parts = build(fleet, RoundParams(mask=mask), dummy=False, shuffle=False)
+    a = _start(base, ids, Digraph.ring(ids), 0.0)
+    return link, parts, ids, a, SEATS[a.round_id]
+
+
+def test_a_seat_proves_itself_against_the_announce_or_is_refused() -> None:
+    """The router (or anyone) edits a seat: another out-neighbour, a dropped in-neighbour,
+    another index, someone else's seat, a seat of another round. Each is refused; the genuine
+    seat still starts the round."""
+    _, parts, ids, a, seats = _seated()
+    me, other = ids[1], ids[2]
+    mine = seats[me]
+    forged = [
+        dataclasses.replace(mine, out=(ids[3],)),
+        dataclasses.replace(mine, ins=()),
+        dataclasses.replace(mine, index=mine.index + 1),
+        dataclasses.replace(seats[ids[3]], node=me),
+        dataclasses.replace(mine, path=mine.path[:-1]),
+        dataclasses.replace(mine, places=()),  # its out-neighbour's place left out
+    ]
+    parts[me].handle(a, 0.0, "base")
+    for seat in forged:
+        with pytest.raises(RemoteProtocolError):
+            parts[me].handle(seat, 0.0, "base")
+        assert parts[me].phase is Phase.AWAITING_SEAT
+    with pytest.raises(RemoteProtocolError, match="not from the base"):
+        parts[me].handle(mine, 0.0, other)
+    out = parts[me].handle(mine, 0.0, "base")
+    assert [m.recipient for m in out if isinstance(m, Share)] == list(mine.out)
+    assert parts[me].handle(mine, 0.0, "base") == []  # a repeat
+    with pytest.raises(RemoteProtocolError, match="second, different seat"):
+        parts[me].handle(dataclasses.replace(mine, ins=()), 0.0, "base")
+
+
+def test_an_early_seat_waits_for_its_announce_and_a_forged_one_cannot_take_its_slot() -> None:
+    _, parts, ids, a, seats = _seated()
+    me = ids[0]
+    forged = dataclasses.replace(seats[me], out=(ids[2],))
+    assert parts[me].handle(forged, 0.0, "base") == []  # before the announce: kept, unchecked
+    assert parts[me].handle(seats[me], 0.0, "base") == []
+    out = parts[me].handle(a, 0.0, "base")  # the one that proves itself is taken
+    assert [m.recipient for m in out if isinstance(m, Share)] == list(seats[me].out)
+
+
+def test_the_leader_is_proved_at_the_head_of_the_roster() -> None:
+    """Group masks: a member takes the group key only from the leader its seat proves at index
+    0; the leader's seat lists the members, checked against the announce's digest."""
+    _, parts, ids, a, seats = _seated(MaskMode.GROUP)
+    lead, me = ids[0], ids[2]
+    assert a.leader == lead and seats[lead].members == tuple(ids)
+    parts[me].handle(a, 0.0, "base")
+    stripped = dataclasses.replace(seats[me], places=tuple(p for p in seats[me].places if p.node != lead))
+    with pytest.raises(RemoteProtocolError, match="leader"):
+        parts[me].handle(stripped, 0.0, "base")
+    parts[lead].handle(a, 0.0, "base")
+    with pytest.raises(RemoteProtocolError, match="members"):
+        parts[lead].handle(dataclasses.replace(seats[lead], members=tuple(ids[:-1])), 0.0, "base")
+    out = parts[lead].handle(seats[lead], 0.0, "base")
+    assert sorted(m.recipient for m in out if isinstance(m, GroupKey)) == ids[1:]
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 64, 513])
+def test_every_seat_of_a_roster_proves_itself_and_no_other_position(n: int) -> None:
+    from mpccsas import roster
+
+    ids = [f"v{i:04d}" for i in range(n)]
+    base = BaseStationMachine("base", RoundParams(), dummy_id="dummy")
+    out = base.start_round(ids, Digraph.ring(ids) if n > 1 else Digraph.from_edges(ids, {}), 0.0)
+    a = next(m for m in out if isinstance(m, Announce))
+    seats = [m for m in out if isinstance(m, Seat)]
+    assert len(seats) == a.n_contributors == n + (a.dummy is not None)
+    for seat in seats:
+        leaf = roster.leaf(seat.index, seat.node, roster.detail(seat.out, seat.ins))
+        assert roster.root_from(leaf, seat.index, a.n_contributors, seat.path) == a.roster
+        if a.n_contributors > 1:
+            wrong = (seat.index + 1) % a.n_contributors
+            assert roster.root_from(leaf, wrong, a.n_contributors, seat.path) != a.roster
