@@ -13,6 +13,7 @@ share or key it still waits for, sealed) where the radio lost one.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 import re
@@ -74,7 +75,14 @@ ID_PATTERN = re.compile(rf"[A-Za-z0-9_.\-]{{1,{MAX_ID_LEN}}}")
 
 
 def valid_id(value: object) -> bool:
-    return isinstance(value, str) and ID_PATTERN.fullmatch(value) is not None
+    return type(value) is str and _valid_id_str(value)
+
+
+@functools.lru_cache(maxsize=16384)
+def _valid_id_str(value: str) -> bool:
+    # Cached: a zone's few thousand ids recur in every frame (the cache is bounded, and a
+    # flood of fresh ids only evicts entries, it cannot grow it).
+    return ID_PATTERN.fullmatch(value) is not None
 
 
 def _check_id(what: str, value: str) -> None:

@@ -23,10 +23,7 @@ DIGEST_BYTES = 32
 
 
 def _h(*parts: bytes) -> bytes:
-    h = hashlib.blake2b(digest_size=DIGEST_BYTES)
-    for part in parts:
-        h.update(part)
-    return h.digest()
+    return hashlib.blake2b(b"".join(parts), digest_size=DIGEST_BYTES).digest()
 
 
 def _ids(ids: Sequence[str]) -> bytes:
@@ -48,7 +45,7 @@ def members_digest(members: Sequence[str]) -> bytes:
 
 
 def _parent(left: bytes, right: bytes) -> bytes:
-    return _h(b"node\0", left, right)
+    return hashlib.blake2b(b"node\0" + left + right, digest_size=DIGEST_BYTES).digest()
 
 
 class Tree:
