@@ -19,6 +19,9 @@ Settings forced on every config before step 4 (so only an explicit ``--cfg`` can
 behind our back) and ``scouting/delay: 0`` (with no scouting there is nothing to wait for; zenoh's
 default makes a router's ``open`` take 500 ms).
 
+A client whose config file sets no ``connect/retry`` gets :data:`CLIENT_RETRY` (it finds a
+restarted router within a second, not zenoh's four).
+
 Every error is a :class:`mpccsas.errors.ConfigError` that names the option and the rule.
 """
 
@@ -45,6 +48,12 @@ DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
 
 WAIT_FOREVER = -1
 """``connect/timeout_ms`` value that makes ``zenoh.open`` wait until a router is reachable."""
+
+CLIENT_RETRY_KEY = "connect/retry"
+CLIENT_RETRY = "{period_init_ms: 250, period_max_ms: 1000, period_increase_factor: 2}"
+"""A client's reconnect schedule once it has lost its router, unless its config file sets one:
+zenoh's default backs off to one attempt every 4 s, so a client could find a restarted router
+up to 4 s late; one TCP connect a second to a dead router costs nothing."""
 
 # Locator protocols zenoh 1.x knows. Those in _IP_PROTOCOLS take host:port addresses.
 _IP_PROTOCOLS = frozenset({"tcp", "udp", "tls", "quic", "ws"})
@@ -233,6 +242,8 @@ def build_config(
         )
     if options.lease_ms is not None:
         _insert(config, "transport/link/tx/lease", str(options.lease_ms), field="--lease-ms")
+    if options.mode == "client" and config.get_json(CLIENT_RETRY_KEY) == pristine.get_json(CLIENT_RETRY_KEY):
+        _insert(config, CLIENT_RETRY_KEY, CLIENT_RETRY, field=CLIENT_RETRY_KEY)
     for key, value in _FORCED:
         _insert(config, key, value, field=key)
     for key, value in options.overrides:
