@@ -59,12 +59,14 @@ class Driven:
     out: Path
     timeline: dict[str, Any]
     rounds: list[dict[str, Any]]
+    pgids: list[int]
 
 
 @pytest.fixture
 def drive(procs: ProcSet, tmp_path: Path) -> Iterator[Callable[..., Driven]]:
-    """Run a driver to its end; at teardown nothing it started may survive (SIGKILL of last
-    resort to every process group it reported, and to anything naming the test's folder)."""
+    """Run a driver to its end. At teardown, whatever it started is SIGKILLed as a last resort
+    (every process group it reported, anything naming the test's folder); the tests assert, in
+    :func:`assert_all_stopped`, that there was nothing left to do."""
     pgids: list[int] = []
     out = tmp_path / "fleet"
 
@@ -78,7 +80,7 @@ def drive(procs: ProcSet, tmp_path: Path) -> Iterator[Callable[..., Driven]]:
         assert code == 0, f"driver exited {code}: {harness.events(proc, 'error')}\n{proc.stderr_tail()}"
         rounds = sorted(harness.events(proc, "round"), key=lambda r: int(r["round"]))
         assert len({r["round"] for r in rounds}) == len(rounds), "a round was recorded twice"
-        return Driven(proc, out, harness.one_event(proc, "done")["timeline"], rounds)
+        return Driven(proc, out, harness.one_event(proc, "done")["timeline"], rounds, list(pgids))
 
     try:
         yield run
@@ -86,7 +88,6 @@ def drive(procs: ProcSet, tmp_path: Path) -> Iterator[Callable[..., Driven]]:
         procs.stop_all()
         harness.kill_groups(pgids)
         harness.kill_pids(harness.live_pids_mentioning(str(out)))
-        assert {g: harness.live_group_members(g) for g in pgids} == {g: [] for g in pgids}
 
 
 def close(a: float | None, b: float | None) -> bool:
@@ -119,13 +120,17 @@ def assert_no_wrong_advice(run: Driven) -> None:
 
 
 def assert_all_stopped(run: Driven, *, may_need_kill: tuple[str, ...] = ()) -> None:
-    """Every fleet child ended on SIGTERM (exit 0), except those allowed to need SIGKILL."""
+    """Every fleet child ended on SIGTERM (exit 0), except those allowed to need SIGKILL, and
+    no process of any group the driver started (routers included) is running."""
     stopped = harness.one_event(run.proc, "stopped")["procs"]
     assert set(stopped) >= {harness.BASE_ID, harness.DUMMY_ID, *CASE1_IDS}
     for name, end in stopped.items():
         allowed = (0, -signal.SIGKILL) if name in may_need_kill else (0,)
         assert end["code"] in allowed and not end["alive"], (name, end)
     assert not run.proc.group_alive()
+    assert len(run.pgids) >= len(stopped) + 1  # the fleet's children and the router(s)
+    assert {g: harness.live_group_members(g) for g in run.pgids} == {g: [] for g in run.pgids}
+    assert harness.live_pids_mentioning(str(run.out)) == []
 
 
 def report(record_property: Callable[[str, object], None], name: str, seconds: float, target: float) -> None:
@@ -166,7 +171,7 @@ def test_ok_rounds_come_back_after_the_base_station_restarts(
     assert 0 < recovery <= RECOVERY_LIMIT_S, t
     # The new base's rounds have all six: no vehicle is stuck in the round the old base left
     # half done (its shares sent, no result ever coming), and each adopts the new advice.
-    after = [r for r in run.rounds if r["t_announce"] >= t["t_ready"]]
+    after = [r for r in run.rounds if r["t_announce"] >= t["t_ready"] and r["round"] >= 0]
     ok = [r for r in after if r["status"] == "ok"]
     assert len(ok) >= 5 and all(r["members"] == CASE1_IDS for r in ok), [(r["round"], r["members"]) for r in ok]
     assert {v for r in ok for v in r["adopted"]} == set(CASE1_IDS)
