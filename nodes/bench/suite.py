@@ -22,6 +22,10 @@ bench.json keys:
 - ``mpc_vs_dpcsas``, ``bytes``, ``crypto_codec``: see nodes.bench.micro. ``mpc_vs_dpcsas`` also
   gets ``dpcsas_network_estimate_s`` per N where the floor was measured: iterations x floor p50,
   since every DP-CSAS iteration needs at least one broadcast and gather.
+- ``faults`` (``--faults``; on by default, off with ``--quick``): seconds to the first ok round
+  after a router restart (``router_restart_s``), a base station restart (``base_restart_s``),
+  and a vehicle cut off by the network (``partition_excluded_s``; None and ``partition_skipped``
+  without network namespaces); see nodes.bench.faults.
 - ``host``: cpus, versions, load averages at start and end, timestamp. ``config``, ``wall_s``,
   ``errors`` (measurements that failed; the exit code is then 1) and ``router_endpoint``.
 """
@@ -42,16 +46,18 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from mpccsas.errors import ConfigError, MpccsasError
+from nodes.bench import faults as bench_faults
 from nodes.bench import fleet as bench_fleet
 from nodes.bench import micro as bench_micro
 from nodes.bench import report as bench_report
 from nodes.bench.fanout import BenchError
-from nodes.launch.procs import ProcError, RouterStartError, embedded_router
+from nodes.launch.procs import REPO_ROOT, ProcError, RouterStartError, embedded_router
 from nodes.net import lifecycle
 from nodes.net.output import console, write_json
 from nodes.net.runtime import express_from_env
 
 T = TypeVar("T")
+FAULTS_CONFIG = REPO_ROOT / "configs" / "paper_case1.toml"
 PERIOD_MIN_S = 0.2
 PERIOD_PER_VEHICLE_S = 0.005
 """Default round period: 5 ms per vehicle (a round of N measured ~2-3 ms per vehicle on 2 busy
@@ -76,6 +82,7 @@ class Settings:
     op_repeats: int
     quick: bool
     log_level: str
+    faults: bool = False
 
 
 # name: (default, quick default)
@@ -91,6 +98,7 @@ _DEFAULTS: dict[str, tuple[Any, Any]] = {
     "floor_warmup": (20, 10),
     "mpc_rounds": (20, 5),
     "op_repeats": (5, 3),
+    "faults": (True, False),
 }
 
 
@@ -120,6 +128,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mpc-rounds", type=int, help=f"timed fake-link rounds per N ({d['mpc_rounds']})")
     parser.add_argument("--op-repeats", type=int, help=f"timed batches per operation ({d['op_repeats']})")
     parser.add_argument("--log-level", default="WARNING", help="log level of the bench and its nodes")
+    parser.add_argument(
+        "--faults",
+        action=argparse.BooleanOptionalAction,
+        help="measure recovery from a router restart, a base restart and a cut link (~1 min; default: on, "
+        "off with --quick)",
+    )
 
 
 def resolve(args: argparse.Namespace) -> Settings:
@@ -141,7 +155,7 @@ def resolve(args: argparse.Namespace) -> Settings:
         out=args.out, ns=tuple(v["n"]), express_ns=tuple(v["express_n"]), mpc_ns=tuple(v["mpc_n"]),
         rounds=v["rounds"], warmup_rounds=v["warmup_rounds"], period_s=v["period"], express_reps=v["express_reps"],
         floor_reps=v["floor_reps"], floor_warmup=v["floor_warmup"], mpc_rounds=v["mpc_rounds"],
-        op_repeats=v["op_repeats"], quick=args.quick, log_level=args.log_level,
+        op_repeats=v["op_repeats"], quick=args.quick, log_level=args.log_level, faults=v["faults"],
     )  # fmt: skip
 
 
@@ -267,6 +281,15 @@ def run(args: argparse.Namespace) -> int:
         doc["bytes"] = bench_micro.wire_bytes()
         with console.status("per-operation costs"):
             doc["crypto_codec"] = bench_micro.crypto_codec(announce_ns=settings.ns, repeats=settings.op_repeats)
+        if settings.faults:
+            run_.step("faults: router restart, base station restart, a vehicle cut off (case 1)")
+            with console.status("faults"):
+                measure = functools.partial(bench_faults.measure, FAULTS_CONFIG, run_.work / "faults")
+                doc["faults"] = run_.attempt("faults", measure)
+            if doc["faults"] is not None:
+                f = doc["faults"]
+                run_.step(f"  router restart {f['router_restart_s']:.2f} s, base restart {f['base_restart_s']:.2f} s, "
+                          f"cut link excluded after {f['partition_excluded_s'] or float('nan'):.2f} s")  # fmt: skip
     except lifecycle.Terminated:
         shutil.rmtree(run_.work, ignore_errors=True)
         console.print("interrupted: every process the bench started has been stopped; no bench.json written")
@@ -293,5 +316,6 @@ def _config(s: Settings) -> dict[str, Any]:
         "rounds": s.rounds, "warmup_rounds": s.warmup_rounds, "express_reps": s.express_reps,
         "period_s": s.period_s if s.period_s is not None else f"max({PERIOD_MIN_S}, {PERIOD_PER_VEHICLE_S} x N)",
         "floor_reps": s.floor_reps, "floor_warmup": s.floor_warmup, "mpc_rounds": s.mpc_rounds,
-        "op_repeats": s.op_repeats, "round_config": "ring, M=100 on [5, 140] km/h, g(x) = 2x + 10, ring arithmetic",
+        "op_repeats": s.op_repeats, "faults": s.faults,
+        "round_config": "ring, M=100 on [5, 140] km/h, g(x) = 2x + 10, ring arithmetic",
     }  # fmt: skip

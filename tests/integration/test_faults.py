@@ -1,8 +1,9 @@
 """Faults a deployment meets: the router restarted, the base station restarted, a vehicle cut off.
 
 Each test runs the paper's case 1 (base, dummy, six vehicle processes) through a driver child
-(``tests/integration/faults_harness.py``) that owns the router and injects the fault just after
-an announce, so a round is most likely in flight. What every test checks:
+(``python -m nodes.bench.faults drive``, which ``mpccsas bench`` measures with too) that owns the
+router and injects the fault just after an announce, so a round is most likely in flight.
+What every test checks:
 
 - rounds come back by themselves: ok rounds with the expected members after the fault; the
   recovery time is measured (printed as ``FAULT ...`` and recorded as a test property) and
@@ -16,6 +17,7 @@ an announce, so a round is most likely in flight. What every test checks:
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 from collections.abc import Callable, Iterator
@@ -25,8 +27,9 @@ from typing import Any
 
 import pytest
 
+from mpccsas.grid import SpeedGrid
+from nodes.bench import faults
 from nodes.net.zone_config import load as load_zone
-from tests.integration import faults_harness as faults
 from tests.integration import fleet_harness as harness
 from tests.integration.procs import Proc, ProcSet
 
@@ -38,16 +41,14 @@ ZONE = load_zone(CASE1)
 GRID = ZONE.round.grid
 MODELS = {vid: model for vid, model in ZONE.vehicle_ids()}
 CASE1_IDS = sorted(MODELS)
-CUT = "R018-1"  # without it the optimum moves (69.09 -> 67.73 km/h), so its absence shows
-LEASE_MS = 2000
+CUT = faults.CUT  # without it the optimum moves (69.09 -> 67.73 km/h), so its absence shows
+LEASE_MS = faults.LEASE_MS
 
-DRIVER_TIMEOUT_S = 150.0
+DRIVER_TIMEOUT_S = faults.DRIVER_TIMEOUT_S
 RECOVERY_TARGET_S = 5.0
 RECOVERY_LIMIT_S = 15.0
 """What the tests assert: the 5 s target with slack for a 2-core machine shared with other runs."""
-ROUTER_DOWN_S = 6.0
-"""How long the router stays away: long enough for zenoh's default reconnect back-off (one try
-every 4 s) to show, which nodes/net/zconfig.py's client retry schedule removes."""
+ROUTER_DOWN_S = faults.ROUTER_DOWN_S
 EXCLUSION_LIMIT_S = 10.0
 
 
@@ -112,11 +113,36 @@ def assert_no_wrong_advice(run: Driven) -> None:
             assert all(close(speed, want) for speed in view["adopted"].values()), (rid, view)
         else:
             assert not view["adopted"], f"advice adopted in round {rid}, which was {view['status']}"
-    accepted = faults.transcript_advice(run.out, GRID, harness.DUMMY_ID)
+    accepted = transcript_advice(run.out, GRID, harness.DUMMY_ID)
     assert accepted, "no vehicle transcript holds a result"
     for vehicle, rid, members, speed in accepted:
         assert vehicle in members, (vehicle, rid, members)
         assert close(speed, harness.oracle_kmh(members, MODELS, GRID)), (vehicle, rid, members, speed)
+
+
+def transcript_advice(out: Path, grid: SpeedGrid, dummy: str) -> list[tuple[str, int, list[str], float]]:
+    """Every result a vehicle accepted, from the transcripts: (vehicle, round, the round's
+    members, the speed it adopted).
+
+    The members are the senders of the aggregates the base station accepted for that round
+    (but the dummy): a round can only be decided with an aggregate from every member, and the
+    base accepts none from anyone else. The adopted speed is the highest grid speed the result
+    names (ties go to the highest speed; affine masks keep grid positions). This covers the
+    rounds the launcher's observer may have missed while the router was away.
+    """
+    senders: dict[int, set[str]] = {}
+    accepted: list[tuple[str, int, list[int]]] = []
+    for path in sorted((out / "transcripts").glob("*.jsonl")):
+        for line in path.read_text().splitlines():
+            rec = json.loads(line)
+            if rec["kind"] == "aggregate":
+                senders.setdefault(int(rec["round"]), set()).add(rec["sender"])
+            elif rec["kind"] == "result":
+                accepted.append((path.stem, int(rec["round"]), list(rec["index"])))
+    return [
+        (node, rid, sorted(senders.get(rid, set()) - {dummy}), max(grid.speed_at(i) for i in index))
+        for node, rid, index in accepted
+    ]
 
 
 def assert_all_stopped(run: Driven, *, may_need_kill: tuple[str, ...] = ()) -> None:
@@ -197,11 +223,10 @@ def netns() -> Iterator[Netns]:
     why = faults.netns_unavailable()
     if why is not None:
         pytest.skip(why)
-    tag = os.getpid() % 100_000
-    subnet = 16 + os.getpid() % 200  # a /30 of 10.213.<subnet>.0 per test process
-    ns = Netns(f"mpf{tag}", f"mpfh{tag}", f"10.213.{subnet}.1", f"10.213.{subnet}.2")
+    name, host_veth, ns_veth, host_ip, ns_ip = faults.netns_names(os.getpid())
+    ns = Netns(name, host_veth, host_ip, ns_ip)
     try:
-        failed = faults.netns_setup(ns.name, ns.host_veth, f"mpfv{tag}", ns.host_ip, ns.ns_ip)
+        failed = faults.netns_setup(ns.name, ns.host_veth, ns_veth, ns.host_ip, ns.ns_ip)
         if failed is not None:
             pytest.skip(f"network namespaces unavailable here: {failed}")
         yield ns

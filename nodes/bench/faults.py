@@ -1,25 +1,30 @@
-"""Drive a fleet through one fault, from a child process: the router restarted, the base station
-restarted, or one vehicle cut off by the network; helpers for the tests that read it.
+"""Recovery from faults, measured on real processes: the router restarted, the base station
+restarted, one vehicle cut off by the network (``mpccsas bench`` section ``faults``; the
+integration tests in tests/integration/test_faults.py run the same driver and check more).
 
-``python -m tests.integration.faults_harness drive --scenario S ...`` starts its own router (so
-it can SIGKILL it and start it again on the same endpoint), a :class:`nodes.launch.fleet.Fleet`
-with transcripts, and an :class:`nodes.roles.observer.Observer` that also watches the member
-tokens. It waits for ``--before`` ok rounds, injects the fault just after an announce (so a
-round is most likely in flight), then waits for ``--after`` ok rounds and prints, as ``EVENT``
-lines: every child it spawned (pid = process group), every finished round, the fault's
+``python -m nodes.bench.faults drive --scenario S ...`` is the driver, a child of whoever
+measures (it opens zenoh sessions; the caller need not). It starts its own router (so it can
+SIGKILL it and start it again on the same endpoint), a :class:`nodes.launch.fleet.Fleet` with
+transcripts, and an :class:`nodes.roles.observer.Observer` that also watches the member tokens.
+It waits for ``--before`` ok rounds, injects the fault just after an announce (so a round is
+most likely in flight), waits for ``--after`` ok rounds with the expected members, and prints
+``EVENT`` lines: every child it spawned (pid = process group), every finished round, the fault's
 timeline (wall-clock times, comparable with the base station's ``t_announce``/``t_end``), and how
-every child ended. Like ``fleet_harness`` it keeps zenoh out of the test process.
+every child ended.
 
 Scenarios:
 
-- ``router``: SIGKILL the router, start it again on the same endpoint (``t_fault``, ``t_ready``).
+- ``router``: SIGKILL the router, keep it away ``--down-s``, start it again on the same
+  endpoint (``t_fault``, ``t_ready`` = its READY line).
 - ``base``: SIGKILL the base station, start it again with the same key and arguments.
 - ``partition``: one vehicle (``--cut``) runs in the network namespace ``--netns`` and reaches
   the router over a veth pair (``--netns-router-ip`` is the router's end, ``--host-veth`` the
-  root namespace's device), with a ``--lease-ms`` link lease; the driver sets ``--host-veth``
+  root namespace's device) with a ``--lease-ms`` link lease; the driver sets ``--host-veth``
   down (``t_fault``) and the vehicle's process keeps running, silent, until the end.
 
-Namespaces and veths are created and removed by the test (see :func:`netns_setup`), never here.
+Whoever starts the driver creates and removes the namespace (:func:`netns_setup`,
+:func:`netns_cleanup`); the driver only cuts the link. :func:`measure` runs all three and
+returns bench.json's ``faults`` section.
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -35,21 +41,25 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from mpccsas.grid import SpeedGrid
-from tests.integration.procs import EVENT_PREFIX, free_port, python_argv
+from nodes.launch.procs import ProcError, free_port, python_argv, spawn
+from nodes.net.lifecycle import EVENT_PREFIX
 
 if TYPE_CHECKING:
     from nodes.launch.fleet import Fleet
-    from nodes.launch.procs import Proc as NodeProc
+    from nodes.launch.procs import Proc
     from nodes.roles.observer import Observer
 
-MODULE = "tests.integration.faults_harness"
+MODULE = "nodes.bench.faults"
 SCENARIOS = ("router", "base", "partition")
 ROUTER_READY_S = 30.0
 ROUTER_START_ATTEMPTS = 3
-
-
-# ------------------------------------------------------------------------------- test side
+ROUTER_DOWN_S = 6.0
+"""How long the router stays away in :func:`measure`: long enough for zenoh's default reconnect
+back-off (one try every 4 s) to show, which nodes/net/zconfig.py's client retry schedule removes."""
+LEASE_MS = 2000
+CUT = "R018-1"
+"""The vehicle cut off: without it case 1's optimum moves (69.09 -> 67.73 km/h)."""
+DRIVER_TIMEOUT_S = 150.0
 
 
 def driver_argv(config: Path, out: Path, scenario: str, *extra: str) -> list[str]:
@@ -57,14 +67,15 @@ def driver_argv(config: Path, out: Path, scenario: str, *extra: str) -> list[str
     return python_argv(MODULE, "drive", "--config", str(config), "--out", str(out), "--scenario", scenario, *extra)
 
 
+# ------------------------------------------------------------------------------- namespaces
+
+
 def _ip(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=30.0, check=False)
 
 
 def netns_unavailable() -> str | None:
-    """Why network namespaces cannot be used here (None: they can)."""
-    import os
-
+    """Why network namespaces cannot be used here (None: they may; :func:`netns_setup` tells)."""
     if os.geteuid() != 0:
         return f"network namespaces need root (ip netns add); running as uid {os.geteuid()}"
     if shutil.which("ip") is None:
@@ -74,8 +85,8 @@ def netns_unavailable() -> str | None:
 
 def netns_setup(ns: str, host_veth: str, ns_veth: str, host_ip: str, ns_ip: str) -> str | None:
     """Create namespace ``ns`` and a veth pair (``host_veth`` here at ``host_ip``/30, ``ns_veth``
-    in ``ns`` at ``ns_ip``/30), both up; returns why not (None: done). Undo with :func:`netns_cleanup`
-    in every case, also after a failure half-way."""
+    in ``ns`` at ``ns_ip``/30), both up; returns why not (None: done). Undo with
+    :func:`netns_cleanup` in every case, also after a failure half-way."""
     steps = [
         ("netns", "add", ns),
         ("link", "add", host_veth, "type", "veth", "peer", "name", ns_veth),
@@ -95,12 +106,25 @@ def netns_setup(ns: str, host_veth: str, ns_veth: str, host_ip: str, ns_ip: str)
 
 def netns_cleanup(ns: str, host_veth: str) -> None:
     """Remove the namespace (its veth end goes with it, and with it the pair) and, should it
-    remain, the root namespace's end. Never raises: this runs in a fixture's teardown."""
+    remain, the root namespace's end. Never raises: this runs in teardowns."""
     with contextlib.suppress(OSError, subprocess.SubprocessError):
         _ip("netns", "del", ns)
     with contextlib.suppress(OSError, subprocess.SubprocessError):
         if _ip("link", "show", host_veth).returncode == 0:
             _ip("link", "del", host_veth)
+
+
+def netns_names(tag: int) -> tuple[str, str, str, str, str]:
+    """(namespace, root-side veth, namespace-side veth, root-side ip, namespace-side ip) for a
+    run tagged ``tag`` (e.g. a pid): names within 15 characters, a /30 of 10.213.0.0/16."""
+    subnet = 16 + tag % 200
+    return (
+        f"mpf{tag % 100_000}",
+        f"mpfh{tag % 100_000}",
+        f"mpfv{tag % 100_000}",
+        f"10.213.{subnet}.1",
+        f"10.213.{subnet}.2",
+    )
 
 
 def netns_exists(ns: str) -> bool:
@@ -111,35 +135,69 @@ def link_exists(dev: str) -> bool:
     return _ip("link", "show", dev).returncode == 0
 
 
-def transcript_advice(out: Path, grid: SpeedGrid, dummy: str) -> list[tuple[str, int, list[str], float]]:
-    """Every result a vehicle accepted, from the transcripts: (vehicle, round, the round's
-    members, the speed it adopted).
-
-    The members are the senders of the aggregates the base station accepted for that round
-    (but the dummy): a round can only be decided with an aggregate from every member, and the
-    base accepts none from anyone else. The adopted speed is the highest grid speed the result
-    names (ties go to the highest speed; affine masks keep grid positions). This covers the
-    rounds the launcher's observer may have missed while the router was away.
-    """
-    senders: dict[int, set[str]] = {}
-    accepted: list[tuple[str, int, list[int]]] = []
-    for path in sorted((out / "transcripts").glob("*.jsonl")):
-        node = path.stem
-        for line in path.read_text().splitlines():
-            rec = json.loads(line)
-            if rec["kind"] == "aggregate":
-                senders.setdefault(int(rec["round"]), set()).add(rec["sender"])
-            elif rec["kind"] == "result":
-                accepted.append((node, int(rec["round"]), list(rec["index"])))
-    return [
-        (node, rid, sorted(senders.get(rid, set()) - {dummy}), max(grid.speed_at(i) for i in index))
-        for node, rid, index in accepted
-    ]
+# ------------------------------------------------------------------------------- measuring
 
 
-# ------------------------------------------------------------------------------- child side
+def child_events(proc: Proc, event: str | None = None) -> list[dict[str, Any]]:
+    """The ``EVENT`` records a driver printed so far, optionally only those of one kind."""
+    out = []
+    for line in proc.stdout_lines():
+        if line.startswith(EVENT_PREFIX):
+            record = json.loads(line[len(EVENT_PREFIX) :])
+            if event is None or record.get("event") == event:
+                out.append(record)
+    return out
 
 
+def _run_driver(config: Path, out: Path, scenario: str, *extra: str) -> dict[str, Any]:
+    """Run one driver to its end; its fault timeline (RuntimeError if it failed)."""
+    proc = spawn(driver_argv(config, out, scenario, "--timeout", str(DRIVER_TIMEOUT_S), *extra), f"faults-{scenario}",
+                 stderr_path=out.parent / f"faults-{scenario}.log")  # fmt: skip
+    try:
+        code = proc.wait(DRIVER_TIMEOUT_S + 60.0)
+    finally:
+        proc.stop()
+        for child in child_events(proc, "spawned"):  # a driver killed half-way leaves its children
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(child["pid"], 9)
+    done = child_events(proc, "done")
+    if code != 0 or not done:
+        raise RuntimeError(f"fault driver {scenario} exited {code}: {child_events(proc, 'error')}")
+    timeline: dict[str, Any] = done[0]["timeline"]
+    return timeline
+
+
+def measure(config: Path, workdir: Path) -> dict[str, Any]:
+    """bench.json's ``faults``: seconds from the router's (base station's) READY after its
+    restart to the end of the first ok round announced after it, and from cutting a vehicle's
+    link to the announce of the first ok round without it (None, with ``partition_skipped``,
+    where namespaces are unavailable). Raises RuntimeError or ProcError if a driver fails."""
+    section: dict[str, Any] = {"config": str(config), "router_down_s": ROUTER_DOWN_S, "lease_ms": LEASE_MS}
+    router = _run_driver(config, workdir / "router", "router", "--down-s", str(ROUTER_DOWN_S))
+    section["router_restart_s"] = router["first_ok"]["t_end"] - router["t_ready"]
+    base = _run_driver(config, workdir / "base", "base")
+    section["base_restart_s"] = base["first_ok"]["t_end"] - base["t_ready"]
+    section["base_restart_from_kill_s"] = base["first_ok"]["t_end"] - base["t_fault"]
+    section["partition_excluded_s"] = None
+    why = netns_unavailable()
+    if why is None:
+        ns, host_veth, ns_veth, host_ip, ns_ip = netns_names(os.getpid())
+        try:
+            why = netns_setup(ns, host_veth, ns_veth, host_ip, ns_ip)
+            if why is None:
+                cut = _run_driver(config, workdir / "partition", "partition", "--netns", ns, "--netns-router-ip",
+                                  host_ip, "--host-veth", host_veth, "--lease-ms", str(LEASE_MS))  # fmt: skip
+                section["partition_excluded_s"] = cut["first_ok"]["t_announce"] - cut["t_fault"]
+                gone = cut.get("t_token_gone")
+                section["partition_token_gone_s"] = None if gone is None else gone - cut["t_fault"]
+        finally:
+            netns_cleanup(ns, host_veth)
+    if why is not None:
+        section["partition_skipped"] = why
+    return section
+
+
+# ------------------------------------------------------------------------------- driver (child)
 def _emit(event: str, **fields: Any) -> None:
     sys.stdout.write(EVENT_PREFIX + json.dumps({"event": event, **fields}, sort_keys=True) + "\n")
     sys.stdout.flush()
@@ -153,7 +211,7 @@ class _Router:
         self.hosts = list(hosts)
         self.port = 0
         self.starts = 0
-        self.proc: NodeProc | None = None
+        self.proc: Proc | None = None
 
     @property
     def endpoints(self) -> list[str]:
@@ -163,8 +221,6 @@ class _Router:
         """Start the router and wait for READY; returns the wall time READY was read. A fresh
         port is tried again if the one picked was taken meanwhile (exit 3), unless ``same_port``
         (a restart must come back where its clients look for it)."""
-        from nodes.launch.procs import ProcError, spawn
-
         for _ in range(ROUTER_START_ATTEMPTS):
             if not same_port:
                 self.port = free_port()
@@ -273,8 +329,8 @@ def _netns_argv(argv: list[str], ns: str, endpoint: str, lease_ms: int) -> list[
 
 
 def _drive(args: argparse.Namespace) -> int:
+    # Imported here: tests import this module for its helpers, and their process needs no zenoh.
     from nodes.launch import fleet as fleet_mod
-    from nodes.launch.procs import spawn
     from nodes.net import lifecycle, zconfig
     from nodes.net.runtime import NodeRuntime
     from nodes.net.zone_config import load as load_zone
@@ -285,7 +341,7 @@ def _drive(args: argparse.Namespace) -> int:
     class FaultFleet(fleet_mod.Fleet):
         """Reports every child it spawns; the ``--cut`` vehicle runs in the namespace."""
 
-        def _spawn(self, name: str, argv: list[str], log: str | None = None) -> NodeProc:
+        def _spawn(self, name: str, argv: list[str], log: str | None = None) -> Proc:
             if netns and name == args.cut:
                 endpoint = f"tcp/{args.netns_router_ip}:{router.port}"
                 command = _netns_argv(argv, args.netns, endpoint, args.lease_ms)
