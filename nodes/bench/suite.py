@@ -22,6 +22,10 @@ bench.json keys:
 - ``mpc_vs_dpcsas``, ``bytes``, ``crypto_codec``: see nodes.bench.micro. ``mpc_vs_dpcsas`` also
   gets ``dpcsas_network_estimate_s`` per N where the floor was measured: iterations x floor p50,
   since every DP-CSAS iteration needs at least one broadcast and gather.
+- ``faults`` (``--faults``; on by default, off with ``--quick``): seconds to the first ok round
+  after a router restart (``router_restart_s``), a base station restart (``base_restart_s``),
+  and a vehicle cut off by the network (``partition_excluded_s``; None and ``partition_skipped``
+  without network namespaces); see nodes.bench.faults.
 - ``host``: cpus, versions, load averages at start and end, timestamp. ``config``, ``wall_s``,
   ``errors`` (measurements that failed; the exit code is then 1) and ``router_endpoint``.
 """
@@ -42,18 +46,20 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from mpccsas.errors import ConfigError, MpccsasError
+from nodes.bench import faults as bench_faults
 from nodes.bench import fleet as bench_fleet
 from nodes.bench import loss as bench_loss
 from nodes.bench import micro as bench_micro
 from nodes.bench import report as bench_report
 from nodes.bench import soak as bench_soak
 from nodes.bench.fanout import BenchError
-from nodes.launch.procs import ProcError, RouterStartError, embedded_router
+from nodes.launch.procs import REPO_ROOT, ProcError, RouterStartError, embedded_router
 from nodes.net import lifecycle
 from nodes.net.output import console, write_json
 from nodes.net.runtime import express_from_env
 
 T = TypeVar("T")
+FAULTS_CONFIG = REPO_ROOT / "configs" / "paper_case1.toml"
 PERIOD_MIN_S = 0.2
 PERIOD_PER_VEHICLE_S = 0.005
 """Default round period: 5 ms per vehicle (a round of N measured ~2-3 ms per vehicle on 2 busy
@@ -87,6 +93,7 @@ class Settings:
     soak_rounds: int = 1000
     soak_kill_every_s: float = 2.0
     soak_period_s: float | None = None
+    faults: bool = False
 
 
 # name: (default, quick default)
@@ -106,6 +113,7 @@ _DEFAULTS: dict[str, tuple[Any, Any]] = {
     "loss_p": ((0.0, 0.01, 0.02, 0.05), (0.0, 0.05)),
     "loss_rounds": (100, 10),
     "scale_n": ((10, 100, 1000), (10, 100)),
+    "faults": (True, False),
 }
 
 
@@ -152,6 +160,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--soak-kill-every", type=float, default=2.0, help="seconds between kills (default 2)")
     parser.add_argument("--soak-period", type=float, default=None, help="seconds between rounds (default: config)")
     parser.add_argument("--log-level", default="WARNING", help="log level of the bench and its nodes")
+    parser.add_argument(
+        "--faults",
+        action=argparse.BooleanOptionalAction,
+        help="measure recovery from a router restart, a base restart and a cut link (~1 min; default: on, "
+        "off with --quick)",
+    )
 
 
 def resolve(args: argparse.Namespace) -> Settings:
@@ -179,7 +193,7 @@ def resolve(args: argparse.Namespace) -> Settings:
         out=args.out, ns=tuple(v["n"]), express_ns=tuple(v["express_n"]), mpc_ns=tuple(v["mpc_n"]),
         rounds=v["rounds"], warmup_rounds=v["warmup_rounds"], period_s=v["period"], express_reps=v["express_reps"],
         floor_reps=v["floor_reps"], floor_warmup=v["floor_warmup"], mpc_rounds=v["mpc_rounds"],
-        op_repeats=v["op_repeats"], quick=args.quick, log_level=args.log_level,
+        op_repeats=v["op_repeats"], quick=args.quick, log_level=args.log_level, faults=v["faults"],
         loss_n=v["loss_n"], loss_ps=tuple(v["loss_p"]), loss_rounds=v["loss_rounds"], scale_ns=tuple(v["scale_n"]),
         soak=args.soak, soak_config=args.soak_config, soak_rounds=args.soak_rounds,
         soak_kill_every_s=args.soak_kill_every, soak_period_s=args.soak_period,
@@ -318,6 +332,15 @@ def run(args: argparse.Namespace) -> int:
         doc["bytes"] = bench_micro.wire_bytes()
         with console.status("per-operation costs"):
             doc["crypto_codec"] = bench_micro.crypto_codec(announce_ns=settings.ns, repeats=settings.op_repeats)
+        if settings.faults:
+            run_.step("faults: router restart, base station restart, a vehicle cut off (case 1)")
+            with console.status("faults"):
+                measure = functools.partial(bench_faults.measure, FAULTS_CONFIG, run_.work / "faults")
+                doc["faults"] = run_.attempt("faults", measure)
+            if doc["faults"] is not None:
+                f = doc["faults"]
+                run_.step(f"  router restart {f['router_restart_s']:.2f} s, base restart {f['base_restart_s']:.2f} s, "
+                          f"cut link excluded after {f['partition_excluded_s'] or float('nan'):.2f} s")  # fmt: skip
     except lifecycle.Terminated:
         shutil.rmtree(run_.work, ignore_errors=True)
         console.print("interrupted: every process the bench started has been stopped; no bench.json written")
@@ -368,7 +391,7 @@ def _config(s: Settings) -> dict[str, Any]:
         "rounds": s.rounds, "warmup_rounds": s.warmup_rounds, "express_reps": s.express_reps,
         "period_s": s.period_s if s.period_s is not None else f"max({PERIOD_MIN_S}, {PERIOD_PER_VEHICLE_S} x N)",
         "floor_reps": s.floor_reps, "floor_warmup": s.floor_warmup, "mpc_rounds": s.mpc_rounds,
-        "op_repeats": s.op_repeats, "scale_ns": list(s.scale_ns),
+        "op_repeats": s.op_repeats, "scale_ns": list(s.scale_ns), "faults": s.faults,
         "loss_n": s.loss_n, "loss_p": list(s.loss_ps), "loss_rounds": s.loss_rounds,
         "round_config": "ring, M=100 on [5, 140] km/h, g(x) = 2x + 10, ring arithmetic",
     }  # fmt: skip
