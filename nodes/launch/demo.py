@@ -21,6 +21,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from mpccsas.emissions import CostModel
 from mpccsas.errors import ConfigError, MpccsasError
+from nodes.launch import demo_compare
 from nodes.launch.demo_report import build_report, draw_plots
 from nodes.launch.fleet import BASE_ID, DUMMY_ID, OBSERVER_ID, Fleet
 from nodes.launch.procs import Proc, embedded_router, spawn
@@ -43,6 +44,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=None, help="SUMO and participation seed (default: config)")
     parser.add_argument("--config", type=Path, default=Path("configs/highway.toml"), help="highway TOML")
     parser.add_argument("--realtime", action="store_true", help="step SUMO on the wall clock, not in lockstep")
+    parser.add_argument(
+        "--compare",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also run, on the same seed and demand, a static zone limit at the mean advised speed, one at "
+        "--static-limit, and smooth driving alone (report.json compare, compare.png; default on)",
+    )
+    parser.add_argument("--static-limit", type=float, default=demo_compare.DEFAULT_STATIC_LIMIT_KMH, metavar="KMH",
+                        help="the fixed static limit the advice is compared with (default 100 km/h)")  # fmt: skip
     parser.add_argument("--log-level", default="WARNING", help="log level of the launcher and the nodes")
 
 
@@ -111,6 +121,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"{args.config}: graph.topology must be 'bridge' for the demo")
     if not args.duration > 0:
         raise ConfigError(f"--duration: must be > 0, got {args.duration}")
+    if not 0 < args.static_limit <= 250:
+        raise ConfigError(f"--static-limit: must be a speed in (0, 250] km/h, got {args.static_limit}")
     seed = cfg.scenario.seed if args.seed is None else args.seed
     out: Path = args.out
     logs = out / "logs"
@@ -164,6 +176,13 @@ def run(args: argparse.Namespace) -> int:
         return 130
     baseline = json.loads((out / "baseline.json").read_text())
     advised = json.loads((out / "advised.json").read_text())
+    compare: list[dict[str, Any]] = []
+    if args.compare:
+        try:
+            compare = _compare(common, baseline, advised, args.static_limit, out, logs)
+        except lifecycle.Terminated:
+            console.print("interrupted: stopping every process")
+            return 130
     report = build_report(
         scenario=str(args.config), cfg=cfg, zone=zone, seed=seed, duration=args.duration, baseline=baseline,
         advised=advised, views=views, car_type=car_type, cost_models=cost_models, fleet=fleet,
@@ -171,10 +190,27 @@ def run(args: argparse.Namespace) -> int:
     )  # fmt: skip
     report["events"] = fleet.events
     report["v2v"] = fleet.traffic()
+    report["compare"] = compare
     write_json(out / "report.json", report)
     plots = draw_plots(report, baseline, advised, out)
+    if compare:
+        plots.append(demo_compare.plot(compare, out / "compare.png"))
     _print_summary(report, out, plots)
     return 0
+
+
+def _compare(common: list[str], baseline: dict[str, Any], advised: dict[str, Any], static_kmh: float,
+             out: Path, logs: Path) -> list[dict[str, Any]]:  # fmt: skip
+    """The comparison runs (bridge processes, no protocol), one after another; their rows."""
+    runs = [("no advice", baseline), ("advised", advised)]
+    plan = demo_compare.variants(demo_compare.mean_advised_kmh(advised), static_kmh)
+    with console.status("comparison runs") as status:
+        for name, stem, extra in plan:
+            status.update(f"comparison run: {name}")
+            path = out / f"compare-{stem}.json"
+            _run_child(["bridge", *common, "--no-advice", *extra, "--out", str(path)], f"bridge-{stem}", logs, 600)
+            runs.append((name, json.loads(path.read_text())))
+    return [demo_compare.entry(name, run, baseline) for name, run in runs]
 
 
 def _drive(rt: NodeRuntime, observer: Observer, launcher: Launcher, bridge: Proc, steps: int) -> None:
@@ -217,4 +253,11 @@ def _print_summary(report: dict[str, Any], out: Path, plots: list[Path]) -> None
     lost = sum(n for k, n in v2v.items() if k.startswith("v2v_lost_"))
     console.print(f"radio: {lost} V2V frames lost (configs' v2v.per), {v2v.get('nacks_sent', 0)} nacks, "
                   f"{v2v.get('resent', 0)} resent")  # fmt: skip
+    for row in report.get("compare", []):
+        saving, cost = row["co2_saving_pct"], row["travel_time_cost_pct"]
+        console.print(
+            f"  {row['name']:<46} CO2 {_fmt(row['co2_g_per_km'], '.1f')} g/km ({_fmt(saving, '+.1f')}% saved), "
+            f"travel time {_fmt(row['travel_time_s'], '.0f')} s ({_fmt(cost, '+.1f')}%), "
+            f"{_fmt(row['throughput_veh_per_h'], '.0f')} trips/h"
+        )
     console.print(f"wrote {out / 'report.json'} and {len(plots)} plots in {report['wall_s']:.0f} s")

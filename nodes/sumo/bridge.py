@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -52,6 +53,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cache", type=Path, default=None, help="scenario cache folder")
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--no-advice", action="store_true", help="baseline: no protocol, nobody advised")
+    parser.add_argument(
+        "--static-limit",
+        type=float,
+        default=None,
+        metavar="KMH",
+        help="with --no-advice: compliant cars in the zone obey a static limit of KMH (a VSL sign), no protocol",
+    )
+    parser.add_argument(
+        "--smooth-compliant",
+        action="store_true",
+        help="with --no-advice: compliant cars in the zone stop dawdling (SUMO sigma 0), nothing else",
+    )
     mode.add_argument("--realtime", action="store_true", help="step on the wall clock instead of lockstep")
     parser.add_argument("--log-level", default="INFO")
 
@@ -215,6 +228,16 @@ def _summary(sim: HighwaySim) -> dict[str, Any]:
     return {"summary": sim.summary().as_dict(), "cars": records}
 
 
+def _baseline_mode(args: argparse.Namespace) -> str:
+    if args.static_limit is not None and not (args.static_limit > 0 and math.isfinite(args.static_limit)):
+        raise ConfigError(f"--static-limit: must be a speed > 0 km/h, got {args.static_limit}")
+    if args.static_limit is not None and args.smooth_compliant:
+        raise ConfigError("--static-limit and --smooth-compliant are separate comparisons: pick one")
+    if args.static_limit is not None:
+        return "static-limit"
+    return "smooth-compliant" if args.smooth_compliant else "baseline"
+
+
 def run(args: argparse.Namespace) -> int:
     log = lifecycle.setup_logging(args.log_level, node="bridge")
     lifecycle.install_signal_handlers()
@@ -233,12 +256,18 @@ def run(args: argparse.Namespace) -> int:
                         compliance_rate=cfg.participation.compliance_rate) as sim:  # fmt: skip
             bridge = Bridge(sim, cfg, seed, base_id=args.base_id)
             if args.no_advice:
-                lifecycle.ready("bridge", mode="baseline", steps=steps)
+                mode = _baseline_mode(args)
+                lifecycle.ready("bridge", mode=mode, steps=steps)
                 for epoch in range(1, steps + 1):
                     state = sim.step()
                     zone, _ = bridge.observe(state, epoch)
-                    bridge.timeline.append(StepRecord(state.time_s, epoch, len(state.ids), len(zone)))
-                result = {"mode": "baseline", **_summary(sim)}
+                    rec = StepRecord(state.time_s, epoch, len(state.ids), len(zone))
+                    if args.static_limit is not None:
+                        rec.applied = len(sim.apply_limit(zone, args.static_limit / 3.6))
+                    if args.smooth_compliant:
+                        rec.applied = len(sim.smooth(zone))
+                    bridge.timeline.append(rec)
+                result = {"mode": mode, "static_limit_kmh": args.static_limit, **_summary(sim)}
             else:
                 result = _advised(args, bridge, steps, log)
         result.update(
@@ -257,6 +286,8 @@ def run(args: argparse.Namespace) -> int:
 def _advised(args: argparse.Namespace, bridge: Bridge, steps: int, log: Any) -> dict[str, Any]:
     if args.key is None:
         raise ConfigError("--key: the bridge needs its key file unless --no-advice")
+    if args.static_limit is not None or args.smooth_compliant:
+        raise ConfigError("--static-limit and --smooth-compliant go with --no-advice (they replace the advice)")
     keys = load(args.key)
     zone_cfg = load_zone(args.config)
     config = zconfig.build_config(zconfig.options_from_args(args, mode="client"))

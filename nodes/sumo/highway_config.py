@@ -78,9 +78,17 @@ class VehicleTypeConfig:
     max_speed_kmh: float | None = None
     speed_factor_dev: float = 0.1
     sigma: float | None = None
+    begin_s: float = 0.0
+    end_s: float | None = None
+    """The flow inserts from ``begin_s`` to ``end_s`` (None: the simulation's demand end): a
+    type with a window of its own changes the traffic mix for a while (a truck wave)."""
 
     def __post_init__(self) -> None:
         where = f"vehicle_types[{self.id!r}]"
+        _require(
+            self.begin_s >= 0.0 and (self.end_s is None or self.begin_s < self.end_s),
+            f"{where}.begin_s", "needs 0 <= begin_s < end_s", (self.begin_s, self.end_s),
+        )  # fmt: skip
         # Flow vehicles are named "<type id>.<n>", so a dot or a space in the id would be ambiguous.
         _require(
             bool(_TYPE_ID.match(self.id)),
@@ -251,6 +259,8 @@ _KEYS: dict[str, dict[str, str]] = {
         "max_speed_kmh": _FLOAT,
         "speed_factor_dev": _FLOAT,
         "sigma": _FLOAT,
+        "begin_s": _FLOAT,
+        "end_s": _FLOAT,
     },
     "participation": {"opt_in_rate": _FLOAT, "compliance_rate": _FLOAT},
     "coverage": {"start_m": _FLOAT, "end_m": _FLOAT},

@@ -143,8 +143,8 @@ def routes_xml(config: ScenarioConfig) -> ET.Element:
                 "id": vtype.id,
                 "type": vtype.id,
                 "route": ROUTE_ID,
-                "begin": "0",
-                "end": repr(config.demand_end),
+                "begin": repr(vtype.begin_s),
+                "end": repr(min(vtype.end_s, config.demand_end) if vtype.end_s is not None else config.demand_end),
                 "probability": repr(vtype.veh_per_hour / 3600.0),
                 # "max" inserts at the fastest safe speed up to the desired one; "desired" would
                 # hold cars back whenever the gap is too small for full speed.

@@ -88,6 +88,10 @@ class _Trip:
     co2_g: float = 0.0
     distance_m: float = 0.0
     advised_mps: float | None = None
+    limit_mps: float | None = None
+    """A static zone limit the car obeys (a compliant car under a VSL sign), or None."""
+    smoothed: bool = False
+    """Its dawdling (SUMO's sigma) switched off in the zone."""
 
 
 class HighwaySim:
@@ -277,18 +281,59 @@ class HighwaySim:
             applied.append(vid)
         return tuple(applied)
 
+    def apply_limit(self, vehicle_ids: Iterable[str], limit_mps: float) -> tuple[str, ...]:
+        """A static zone limit (a variable speed limit sign): the compliant ones of
+        ``vehicle_ids`` may not exceed ``limit_mps`` (setMaxSpeed), and otherwise drive as
+        they would, dawdling included. Returns the ids it now applies to."""
+        self._require_open()
+        if not (np.isfinite(limit_mps) and limit_mps > 0.0):
+            raise ValueError(f"a speed limit must be finite and > 0, got {limit_mps}")
+        applied = []
+        for vid in sorted(set(vehicle_ids)):
+            trip = self._present(vid)
+            if trip is None or not trip.compliant:
+                continue
+            if trip.limit_mps != limit_mps:
+                libsumo.vehicle.setMaxSpeed(vid, float(limit_mps))
+                trip.limit_mps = float(limit_mps)
+            applied.append(vid)
+        return tuple(applied)
+
+    def smooth(self, vehicle_ids: Iterable[str]) -> tuple[str, ...]:
+        """Switch off the dawdling (SUMO's sigma) of the compliant ones of ``vehicle_ids``:
+        what a car holding an advised speed also stops doing. Returns their ids."""
+        self._require_open()
+        applied = []
+        for vid in sorted(set(vehicle_ids)):
+            trip = self._present(vid)
+            if trip is None or not trip.compliant:
+                continue
+            if not trip.smoothed:
+                libsumo.vehicle.setImperfection(vid, 0.0)
+                trip.smoothed = True
+            applied.append(vid)
+        return tuple(applied)
+
     def release(self, vehicle_id: str) -> bool:
-        """Hand ``vehicle_id`` back to its own driver (setSpeed -1) if it is holding advice.
+        """Hand ``vehicle_id`` back to its own driver if it holds advice (setSpeed -1), a zone
+        limit (its type's maximum speed again) or smoothing (its type's sigma again).
 
         Returns whether anything was released; a car that is gone or was never advised is a
         no-op, so a shell can release every car that leaves the zone without checking first.
         """
         self._require_open()
         trip = self._present(vehicle_id)
-        if trip is None or trip.advised_mps is None:
+        if trip is None or (trip.advised_mps is None and trip.limit_mps is None and not trip.smoothed):
             return False
-        libsumo.vehicle.setSpeed(vehicle_id, -1.0)
-        trip.advised_mps = None
+        if trip.advised_mps is not None:
+            libsumo.vehicle.setSpeed(vehicle_id, -1.0)
+            trip.advised_mps = None
+        if trip.limit_mps is not None:
+            libsumo.vehicle.setMaxSpeed(vehicle_id, libsumo.vehicletype.getMaxSpeed(trip.type_id))
+            trip.limit_mps = None
+        if trip.smoothed:
+            libsumo.vehicle.setImperfection(vehicle_id, libsumo.vehicletype.getImperfection(trip.type_id))
+            trip.smoothed = False
         return True
 
     def advised_speed(self, vehicle_id: str) -> float | None:
