@@ -119,8 +119,10 @@ def soak(
             killer.stop()
             fleet.stop()
     finally:
-        killer.stop()
-        fleet.stop()
+        try:
+            killer.stop()
+        finally:
+            fleet.stop()  # whatever the killer did, no process of the soak outlives it
     ok = [r for r in records if r["status"] == "ok"]
     growth = {
         who: round(100.0 * (m[1] - m[0]) / m[0], 1) if len(m) == 2 and m[0] and m[1] else None

@@ -66,7 +66,7 @@ def entry(name: str, run: dict[str, Any], baseline: dict[str, Any]) -> dict[str,
         "by_class": {t: g["co2_g_per_km"] for t, g in run["summary"]["by_type"].items()},
         "travel_time_s": total["mean_travel_time_s"],
         "throughput_veh_per_h": total["completed"] / duration_h if duration_h else None,
-        "co2_saving_pct": None if saving is None else -saving,
+        "co2_saving_pct": None if saving is None else 0.0 - saving,
         "travel_time_cost_pct": change(total["mean_travel_time_s"], base["mean_travel_time_s"]),
     }
 
