@@ -21,7 +21,6 @@ versions of a share.
 
 from __future__ import annotations
 
-import statistics
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -248,15 +247,17 @@ class ParticipantMachine:
         return []
 
     def _resend_after(self, a: Announce) -> float:
-        """``resend_s`` if set; else four times the median of how long our recent rounds'
-        shares took to arrive (a radio that loses frames is rarely slow: waiting four typical
-        round trips tells a loss from a late peer), within [RESEND_MIN_S, timeout / 8]."""
+        """``resend_s`` if set; else twice the longest of our recent rounds' waits for their
+        shares (those that needed no nack), within [RESEND_MIN_S, timeout / 8]. The longest,
+        not a typical one: in a group-masked round the leader seals the key to one member after
+        another, so the last ones wait several times the median, and a nack sent on a late but
+        not lost frame only adds load where it is already slow."""
         if self.resend_s is not None:
             return self.resend_s
         cap = a.timeout_s * RESEND_FRACTION
         if len(self._waits) < 3:
             return cap
-        return min(max(4.0 * statistics.median(self._waits), RESEND_MIN_S), cap)
+        return min(max(2.0 * max(self._waits), RESEND_MIN_S), cap)
 
     def _owed(self, r: _Round) -> list[str]:
         """Who still owes us a share (or, while we wait for it, the group key)."""
