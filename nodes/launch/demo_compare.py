@@ -80,6 +80,7 @@ def plot(rows: list[dict[str, Any]], path: Path) -> Path:
             continue
         ax.scatter([x], [y], s=40, color=f"C{k}")
         ax.annotate(row["name"], (x, y), textcoords="offset points", xytext=(5, 4), fontsize=7)
+    ax.margins(x=0.35, y=0.15)  # room for the labels
     ax.axhline(0.0, color="grey", lw=0.6)
     ax.axvline(0.0, color="grey", lw=0.6)
     ax.set_xlabel("mean travel time of completed trips vs no advice (%)")
@@ -94,7 +95,9 @@ def plot(rows: list[dict[str, Any]], path: Path) -> Path:
     bars.set_xticks(xs, classes)
     bars.set_ylabel("CO2 (g/km, SUMO)")
     bars.set_title("CO2 per km by vehicle class")
-    bars.legend(fontsize=7)
+    top = max((v or 0.0 for row in rows for v in row["by_class"].values()), default=1.0)
+    bars.set_ylim(0.0, 1.45 * top if top > 0 else 1.0)  # the legend sits above the bars
+    bars.legend(fontsize=7, loc="upper left", ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

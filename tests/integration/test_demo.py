@@ -48,7 +48,8 @@ DURATION_S = 90.0
 DEMO_TIMEOUT_S = 120.0  # the demo itself takes ~15 s; SUMO, 20 processes and plots on 2 cores
 TEST_TIMEOUT_S = 180.0  # pytest-timeout: the module fixture runs inside the first test's budget
 MARK_ENV = "MPCCSAS_TEST_DEMO_RUN"
-SERVICES = frozenset({"base", "dummy", "router", "bridge", "bridge-baseline"})
+SERVICES = frozenset({"base", "dummy", "router", "bridge", "bridge-baseline", "bridge-static-mean", "bridge-static-fixed",
+                      "bridge-smooth"})  # fmt: skip
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 SETTLE_S = 6.0
 """Time a newly advised car needs to reach the advice: from ~140 to 67 km/h at SUMO's default
@@ -215,7 +216,7 @@ def test_report_keys_and_plots(demo: DemoRun) -> None:
         assert data["mode"] == mode and len(data["timeline"]) == DURATION_S and data["cars"]
     assert all(s["compliant_speed_error_kmh"] is None for s in demo.json("baseline.json")["timeline"])
     pngs = sorted(demo.out.glob("*.png"))
-    assert len(pngs) == 4, pngs
+    assert len(pngs) == 5 and demo.out / "compare.png" in pngs, pngs
     for png in pngs:
         head = png.read_bytes()[:8]
         assert head == PNG_MAGIC and png.stat().st_size > 5000, png
@@ -314,3 +315,27 @@ def test_compliant_cars_approach_the_advised_speed(demo: DemoRun) -> None:
     errors = [s["compliant_speed_error_kmh"] for s in settled]
     assert max(errors) < SPEED_ERROR_KMH, errors
     assert float(np.median(errors)) < 0.5, errors
+
+
+@pytest.mark.timeout(TEST_TIMEOUT_S)
+def test_the_advice_is_compared_with_static_limits_and_smooth_driving(demo: DemoRun) -> None:
+    """Same seed and demand: a static limit at the advised run's mean advice, one at 100 km/h,
+    and smooth driving alone, each a run of its own whose limit the compliant cars obeyed."""
+    report, advised, baseline = demo.json("report.json"), demo.json("advised.json"), demo.json("baseline.json")
+    rows = {r["name"].split(" (")[0] if r["name"].startswith("static") else r["name"]: r for r in report["compare"]}
+    names = [r["name"] for r in report["compare"]]
+    assert names[:2] == ["no advice", "advised"] and len(names) == 5, names
+    speeds = [s["advised_kmh"] for s in advised["timeline"] if s["advised_kmh"] is not None and s["applied"]]
+    mean = float(np.mean(speeds))
+    static = [r for r in report["compare"] if r["mode"] == "static-limit"]
+    assert [r["static_limit_kmh"] for r in static] == [pytest.approx(mean, abs=0.05), 100.0]
+    assert rows["no advice"]["co2_saving_pct"] == 0.0 and rows["no advice"]["travel_time_cost_pct"] == 0.0
+    assert rows["advised"]["co2_g_per_km"] == report["co2"]["advised_g_per_km"]
+    assert rows["no advice"]["co2_g_per_km"] == baseline["summary"]["total"]["co2_g_per_km"]
+    for row in report["compare"]:
+        assert row["co2_g_per_km"] > 0.0 and row["travel_time_s"] > 0.0 and row["throughput_veh_per_h"] > 0.0, row
+        assert set(row["by_class"]) == set(baseline["summary"]["by_type"]), row
+    # the limit was really applied: compliant cars under it in the zone, every step with cars there
+    limited = demo.json("compare-static-fixed.json")
+    assert limited["mode"] == "static-limit" and sum(s["applied"] for s in limited["timeline"]) > 0
+    assert demo.json("compare-smooth.json")["mode"] == "smooth-compliant"
