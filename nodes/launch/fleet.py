@@ -21,7 +21,8 @@ from typing import Any
 from mpccsas.emissions import CostModel
 from mpccsas.errors import ConfigError
 from mpccsas.optimum import grid_optimum
-from nodes.launch.procs import Proc, ProcError, spawn
+from nodes.launch.procs import Proc, ProcError
+from nodes.launch.starter import METHODS, Starter
 from nodes.net import keys as keyfiles
 from nodes.net import lifecycle, zconfig
 from nodes.net.lifecycle import EVENT_PREFIX
@@ -52,6 +53,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--restart-dead",
         action="store_true",
         help="start again any node that dies (each death and restart is an event in fleet.json)",
+    )
+    parser.add_argument(
+        "--start",
+        choices=METHODS,
+        default="zygote",
+        help="how node processes start: forked from one pre-imported parent (default; a fresh "
+        "interpreter if that fails) or each as a fresh interpreter (spawn)",
     )
     parser.add_argument(
         "--transcripts",
@@ -90,11 +98,15 @@ class Fleet:
     _t0: float = field(default_factory=time.monotonic)
     """Whom the vehicles seal their advice to: the launcher's observer (and, in the demo, the bridge)."""
     restarts: dict[str, int] = field(default_factory=dict)
+    start_method: str = "zygote"
+    """``zygote`` (fork each node from one pre-imported parent) or ``spawn`` (see nodes.launch.starter)."""
 
     def __post_init__(self) -> None:
         self.provisioner = keyfiles.Provisioner(self.out / "keys")
         self.logs = self.out / "logs"
         self.logs.mkdir(parents=True, exist_ok=True)
+        # Started now: it imports while the launcher provisions keys and opens its session.
+        self.starter = Starter(self.logs / "zygote.log", method=self.start_method, label=str(self.out), env=self.env)
 
     # ---------------------------------------------------------------- processes
     def _common(self, key: Path) -> list[str]:
@@ -105,7 +117,7 @@ class Fleet:
 
     def _spawn(self, name: str, argv: list[str], log: str | None = None) -> Proc:
         log_path = self.logs / f"{log or name}.log"
-        proc = spawn([sys.executable, "-m", "nodes.cli", *argv], name, self.env, stderr_path=log_path)
+        proc = self.starter.spawn([sys.executable, "-m", "nodes.cli", *argv], name, self.env, stderr_path=log_path)
         self.procs[name] = proc
         self.argvs[name] = argv
         return proc
@@ -216,12 +228,15 @@ class Fleet:
     def stop(self) -> None:
         """Stop every process this fleet started (SIGTERM, then SIGKILL). Safe to call twice."""
         self._expected_exit.update(self.procs)
-        for name, proc in list(self.procs.items()):
-            if name not in (BASE_ID, DUMMY_ID):
-                proc.stop(timeout=5.0)
+        vehicles = [proc for name, proc in self.procs.items() if name not in (BASE_ID, DUMMY_ID)]
+        for proc in vehicles:
+            proc.terminate()  # all at once: they exit in parallel, then each is reaped
+        for proc in vehicles:
+            proc.stop(timeout=5.0)
         for name in (BASE_ID, DUMMY_ID):
             if name in self.procs:
                 self.procs[name].stop(timeout=5.0)
+        self.starter.close()
 
     def alive(self) -> dict[str, bool]:
         """Whether each process this fleet started (and did not retire) is still running."""
@@ -325,12 +340,13 @@ def run(args: argparse.Namespace) -> int:
         zconfig.validate_endpoint(ep, field="--connect")
     vehicles = zone.vehicle_ids()
     timeout = args.timeout or (120.0 + args.rounds * (period + zone.round.timeout_s))
+    t0 = time.monotonic()
     fleet = Fleet(zone, args.config, connect, args.out, period, args.log_level, transcripts=args.transcripts,
-                  restart_dead=args.restart_dead)  # fmt: skip
+                  restart_dead=args.restart_dead, start_method=args.start)  # fmt: skip
+    start_s: float | None = None
     failure = ""
     records: list[dict[str, Any]] = []
     alive: dict[str, bool] = {}
-    t0 = time.monotonic()
     config = zconfig.build_config(zconfig.client_options(connect))
     lifecycle.install_signal_handlers()
     try:
@@ -340,6 +356,11 @@ def run(args: argparse.Namespace) -> int:
             try:
                 fleet.start_services(min_members=len(vehicles))
                 fleet.start_vehicles(vehicles)
+                start_s = time.monotonic() - t0
+                console.print(
+                    f"{len(vehicles) + 2} processes READY in {start_s:.1f} s "
+                    f"({fleet.starter.forked} forked from the zygote, {fleet.starter.spawned} spawned)"
+                )
                 records = collect(fleet, observer, args.rounds, timeout)
             except RoundsTimeout as exc:
                 failure, records = str(exc), exc.records
@@ -365,6 +386,8 @@ def run(args: argparse.Namespace) -> int:
         "observer_rejected": dict(observer.rejected), "wall_s": time.monotonic() - t0,
         "rejected": dict(sorted(rejected.items())), "rejected_by_node": by_node, "alive_at_end": alive,
         "events": fleet.events, "restarts": dict(fleet.restarts), "error": failure or None,
+        "start_s": start_s, "start": {"method": args.start, "forked": fleet.starter.forked,
+                                      "spawned": fleet.starter.spawned},
     }  # fmt: skip
     write_json(args.out / "fleet.json", result)
     if failure:

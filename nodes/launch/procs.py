@@ -19,7 +19,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, Protocol
 
 from mpccsas.errors import MpccsasError
 from nodes.net.lifecycle import EVENT_PREFIX, READY_PREFIX, ExitCode, parse_ready
@@ -52,12 +52,26 @@ def python_argv(module: str, *args: str) -> list[str]:
     return [sys.executable, "-m", module, *args]
 
 
-class Proc:
-    """One spawned child process and what it printed. Create with :func:`spawn`."""
+class ChildHandle(Protocol):
+    """What :class:`Proc` needs of a child: ``subprocess.Popen``'s interface, which
+    :class:`nodes.launch.starter.ForkedChild` (a node forked by the zygote) has too."""
 
-    def __init__(
-        self, argv: Sequence[str], name: str, popen: subprocess.Popen[str], stderr_path: Path | None = None
-    ) -> None:
+    @property
+    def pid(self) -> int: ...
+    @property
+    def stdout(self) -> IO[str] | None: ...
+    @property
+    def stderr(self) -> IO[str] | None: ...
+    def poll(self) -> int | None: ...
+    def wait(self, timeout: float | None = None) -> int: ...
+    def send_signal(self, sig: int, /) -> None: ...
+
+
+class Proc:
+    """One child process (spawned, or forked by the zygote) and what it printed. Create with
+    :func:`spawn` or :meth:`nodes.launch.starter.Starter.spawn`."""
+
+    def __init__(self, argv: Sequence[str], name: str, popen: ChildHandle, stderr_path: Path | None = None) -> None:
         self.argv = list(argv)
         self.name = name
         self.popen = popen
@@ -80,7 +94,7 @@ class Proc:
             reader.start()
 
     def __repr__(self) -> str:
-        return f"Proc({self.name!r}, pid={self.pid}, returncode={self.popen.returncode})"
+        return f"Proc({self.name!r}, pid={self.pid}, returncode={self.popen.poll()})"
 
     @property
     def pid(self) -> int:
@@ -275,6 +289,16 @@ def _signal_group(pgid: int, signum: int) -> None:
         os.killpg(pgid, signum)
 
 
+def child_environment(env: dict[str, str] | None = None) -> dict[str, str]:
+    """A child's environment: this process's, the repository root on ``PYTHONPATH``,
+    ``PYTHONUNBUFFERED=1`` (children print line by line), then ``env`` over it."""
+    child_env = dict(os.environ)
+    child_env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])
+    child_env["PYTHONUNBUFFERED"] = "1"
+    child_env.update(env or {})
+    return child_env
+
+
 def spawn(
     argv: Sequence[str],
     name: str,
@@ -289,10 +313,7 @@ def spawn(
     ``PYTHONPATH`` and ``PYTHONUNBUFFERED=1`` is set so that children print line by line. stdin
     is ``/dev/null``. With ``stderr_path`` the child's stderr is appended to that file.
     """
-    child_env = dict(os.environ)
-    child_env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])
-    child_env["PYTHONUNBUFFERED"] = "1"
-    child_env.update(env or {})
+    child_env = child_environment(env)
     err: Any = subprocess.PIPE
     if stderr_path is not None:
         stderr_path.parent.mkdir(parents=True, exist_ok=True)
