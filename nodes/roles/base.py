@@ -32,6 +32,7 @@ DEFAULT_DUMMY = "dummy"
 EXCLUDE_AFTER = 2
 EXCLUDE_S = 30.0
 MAX_PENDING = 4096
+CERT_RETRY_PASS_S = 0.25
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -97,6 +98,8 @@ class BaseNode:
     """Member -> aborts in a row it was named for (see :meth:`_blame`)."""
     excluded_until: dict[str, float] = field(default_factory=dict)
     transcript: Transcript | None = None
+    retry_at: float = 0.0
+    """When :meth:`_retry_uncertified` next looks at the token holders still without a certificate."""
     sat_out: int = 0
     """Member-rounds left out because the vehicles' policy would refuse them (no vehicle to
     share with, or too few members)."""
@@ -165,6 +168,16 @@ class BaseNode:
             self.pending.discard(node_id)
             self.rt.count("unknown_sender", f"member {node_id}: no valid vehicle certificate; not admitted")
 
+    def _retry_uncertified(self, now: float) -> None:
+        """Ask again for the certificates of token holders not admitted yet: a fetch misses when
+        a loaded vehicle answers late, and that vehicle must not stay out for good. The
+        runtime's per-id back-off (up to 5 s) and rate limit bound what a stranger's token costs."""
+        if now < self.retry_at:
+            return
+        self.retry_at = now + CERT_RETRY_PASS_S
+        waiting = [i for i in self.tokens if i not in self.members and not self.rt.knows(i)]
+        self.rt.request_keys(waiting[:MAX_PENDING])
+
     def _membership_changed(self) -> None:
         if self.schedule == "period":
             self.next_round_at = time.monotonic()  # membership changed: a round at once
@@ -201,6 +214,7 @@ class BaseNode:
     def on_tick(self) -> float:
         now = time.monotonic()
         self._emit(self.machine.tick(now))
+        self._retry_uncertified(now)
         if self.machine.in_progress():
             return 0.02
         if self.schedule == "step":

@@ -30,6 +30,12 @@ from nodes.roles.topology import RadioTruth, graph_check
 
 GRAPH_WAIT_S = 0.5
 """Longest an announce waits for the bridge's graph of its epoch (bridge topology)."""
+KEY_WAIT_S = 2.5
+"""Longest an announce waits (at most half its round's timeout) for the certificates of the
+peers it names. The loop goes on meanwhile: a fresh fleet's first round has every vehicle ask
+for its neighbours' keys at once, and on a loaded machine a reply can take longer than one
+fetch (CERT_FETCH_TIMEOUT_S); a fetch that missed is started again until then."""
+KEY_RECHECK_S = 0.05
 MAX_WAIT_S = 1.0
 """Longest the loop blocks without a message; a stop signal delivered to one of zenoh's
 threads is only acted on when the main thread wakes."""
@@ -82,6 +88,9 @@ class ParticipantNode:
         self.radio: RadioTruth | None = None
         self._held: tuple[Announce, str, float, float] | None = None
         """An announce waiting for the bridge graph of its epoch: (announce, sender, t_wall, until)."""
+        self._keys_held: tuple[Announce, str, float, float, list[str]] | None = None
+        """An announce waiting for its peers' certificates: (announce, sender, t_wall, until, peers)."""
+        rt.on_admitted = self._on_admitted
 
     def on_item(self, item: Item) -> None:
         if item.tag == "graph":
@@ -96,21 +105,47 @@ class ParticipantNode:
             return
         if isinstance(message, Announce) and sender == self.base_id:
             # Keys of everyone we exchange shares with, before the machine needs them (ids a
-            # signed announce names: worth a short wait; a stranger's frames never are).
+            # signed announce names: worth a wait; a stranger's frames never are).
             peers = [*message.in_of(self.me), *dict(message.graph).get(self.me, ())]
             if message.mask is not MaskMode.AFFINE and self.me in message.members:
                 # The group key: from the leader, or (as the leader) to every other member.
                 peers += list(message.members) if leader(message) == self.me else [leader(message)]
-            missing = self.rt.ensure_keys(peers)
-            if missing:
-                self.rt.log.warning("round %d: no certificate for %s", message.round_id, missing[:5])
-            if self.radio is not None and not self.radio.knows(message.epoch):
-                # The bridge's graph of this epoch and the announce travel separately: wait a
-                # little for the graph (without it the policy refuses the round).
-                self._held = (message, sender, item.t_wall, time.monotonic() + GRAPH_WAIT_S)
-                self.rt.query(topics.graph(self.rt.zone), "graph", "graph")  # a late joiner missed it
+            if self.rt.ensure_keys(peers, timeout=0.0):  # fetches started; the loop goes on
+                until = time.monotonic() + min(KEY_WAIT_S, message.timeout_s / 2)
+                self._keys_held = (message, sender, item.t_wall, until, list(dict.fromkeys(peers)))
                 return
+            self._keys_held = None  # a newer announce replaces one still waiting
+            self._after_keys(message, sender, item.t_wall)
+            return
         self.feed(message, sender, item.t_wall)
+
+    def _after_keys(self, message: Announce, sender: str, t_wall: float) -> None:
+        if self.radio is not None and not self.radio.knows(message.epoch):
+            # The bridge's graph of this epoch and the announce travel separately: wait a
+            # little for the graph (without it the policy refuses the round).
+            self._held = (message, sender, t_wall, time.monotonic() + GRAPH_WAIT_S)
+            self.rt.query(topics.graph(self.rt.zone), "graph", "graph")  # a late joiner missed it
+            return
+        self.feed(message, sender, t_wall)
+
+    def _on_admitted(self, _node_id: str, _role: str) -> None:
+        self._check_keys(time.monotonic())
+
+    def _check_keys(self, now: float) -> None:
+        """Release the announce waiting for certificates once they are all in (or its time is
+        up: the machine then fails the round on the unknown peer); fetch again what missed."""
+        held = self._keys_held
+        if held is None:
+            return
+        announce, sender, t_wall, until, peers = held
+        missing = [p for p in peers if not self.rt.knows(p)]
+        if missing and now < until:
+            self.rt.ensure_keys(missing, timeout=0.0)  # restarts the fetches that are over
+            return
+        self._keys_held = None
+        if missing:
+            self.rt.log.warning("round %d: no certificate for %s", announce.round_id, missing[:5])
+        self._after_keys(announce, sender, t_wall)
 
     def _on_graph(self, item: Item) -> None:
         decoded = self.rt.decode_report(item, "graph")
@@ -174,13 +209,17 @@ class ParticipantNode:
 
     def on_tick(self) -> float:
         now = time.monotonic()
+        self._check_keys(now)
         held = self._held
         if held is not None and now >= held[3]:
             self._held = None
             self.feed(held[0], held[1], held[2])  # the policy refuses it: graph_unknown
         self.emit(self.machine.tick(now), time.time())
         deadline = self.machine.deadline()
-        return MAX_WAIT_S if deadline is None else min(max(deadline - now, 0.0) + 1e-3, MAX_WAIT_S)
+        wait = MAX_WAIT_S if deadline is None else min(max(deadline - now, 0.0) + 1e-3, MAX_WAIT_S)
+        if self._keys_held is not None:
+            wait = min(wait, KEY_RECHECK_S)  # a fetch that missed is started again
+        return wait
 
 
 def serve(args: argparse.Namespace, role: str, make_machine: MachineFactory, radio: RadioTruth | None = None) -> int:
