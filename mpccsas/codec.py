@@ -36,7 +36,7 @@ the peer sent.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import msgpack
@@ -220,14 +220,7 @@ def encode_body(message: Message) -> bytes:
     """The body bytes of ``message`` (what a signature covers)."""
     obj: dict[str, Any]
     if isinstance(message, Announce):
-        obj = {
-            "r": message.round_id, "z": message.zone, "base": message.base,
-            "mem": list(message.members), "g": {v: list(o) for v, o in message.graph},
-            "dummy": message.dummy, "lo": float(message.grid_lo_kmh), "hi": float(message.grid_hi_kmh),
-            "m": message.grid_m, "ar": message.arithmetic.value, "fb": message.frac_bits,
-            "mask": message.mask.value, "a": float(message.affine_a), "b": float(message.affine_b),
-            "to": float(message.timeout_s), "ep": message.epoch, "cb": float(message.cost_bound),
-        }  # fmt: skip
+        obj = _announce_obj(message, message.graph)
     elif isinstance(message, (Share, GroupKey)):
         obj = {"r": message.round_id, "from": message.sender, "to": message.recipient, "sealed": message.sealed}
     elif isinstance(message, Aggregate):
@@ -241,6 +234,15 @@ def encode_body(message: Message) -> bytes:
     else:
         raise TypeError(f"not a protocol message: {type(message).__name__}")
     return _pack(obj)
+
+
+def _announce_obj(a: Announce, graph: tuple[tuple[str, tuple[str, ...]], ...]) -> dict[str, Any]:
+    return {
+        "r": a.round_id, "z": a.zone, "base": a.base, "mem": list(a.members), "g": {v: list(o) for v, o in graph},
+        "dummy": a.dummy, "lo": float(a.grid_lo_kmh), "hi": float(a.grid_hi_kmh), "m": a.grid_m,
+        "ar": a.arithmetic.value, "fb": a.frac_bits, "mask": a.mask.value, "a": float(a.affine_a),
+        "b": float(a.affine_b), "to": float(a.timeout_s), "ep": a.epoch, "cb": float(a.cost_bound),
+    }  # fmt: skip
 
 
 def _enum(enum: type, value: str, what: str) -> Any:
@@ -323,8 +325,9 @@ def announce_digest(announce: Announce) -> bytes:
     """The digest shares, aggregates and results bind to: of the announce's body with its graph
     in a canonical (sorted) order, so the base station's object and a vehicle's decoded copy
     give the same bytes."""
-    canonical = replace(announce, graph=tuple(sorted(announce.graph)))
-    return digest(encode_body(canonical))
+    # The body of the announce with the sorted graph, without building (and validating again)
+    # a second Announce: every vehicle computes this for every announce.
+    return digest(_pack(_announce_obj(announce, tuple(sorted(announce.graph)))))
 
 
 def decode_message(data: bytes) -> tuple[Envelope, Message]:

@@ -10,6 +10,7 @@ Round flow: Announce (base -> all), Share (vehicle -> out-neighbour, sealed), Ag
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 import re
@@ -31,6 +32,8 @@ AnyVec = NDArray[Any]
 """A ring (uint64) or real (float64) vector; which one is fixed by the round's arithmetic."""
 
 MAX_ID_LEN = 64
+ID_CACHE = 16384
+"""Ids whose validity is remembered (at most 64 characters each: ~2 MB at most)."""
 MAX_MEMBERS = 4096
 MAX_GRID = 10_000
 MAX_EPOCH = 2**63 - 1
@@ -67,7 +70,18 @@ ID_PATTERN = re.compile(rf"[A-Za-z0-9_.\-]{{1,{MAX_ID_LEN}}}")
 
 
 def valid_id(value: object) -> bool:
+    """Whether ``value`` is a node or zone id (see :data:`ID_PATTERN`)."""
+    if type(value) is str:
+        return len(value) <= MAX_ID_LEN and _valid_id_str(value)
     return isinstance(value, str) and ID_PATTERN.fullmatch(value) is not None
+
+
+@functools.lru_cache(maxsize=ID_CACHE)
+def _valid_id_str(value: str) -> bool:
+    # Memoised: every announce and result names every member, and every vehicle checks them
+    # all in every round (in the codec and again on construction). Only exact str objects of
+    # at most MAX_ID_LEN characters are cached, so the cache stays small whatever arrives.
+    return ID_PATTERN.fullmatch(value) is not None
 
 
 def _check_id(what: str, value: str) -> None:
