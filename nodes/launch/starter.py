@@ -38,8 +38,15 @@ from typing import IO, Any
 from nodes.launch.procs import REPO_ROOT, Proc, child_environment, spawn
 
 ZYGOTE_MODULE = "nodes.launch.zygote"
-NODE_MODULES = ("nodes.cli", "nodes.roles.vehicle", "nodes.roles.base", "nodes.roles.dummy")
-"""What the fleet's zygote imports: every node kind the launchers start per car or zone."""
+NODE_MODULES = (
+    "nodes.cli",
+    "nodes.roles.vehicle",
+    "nodes.roles.base",
+    "nodes.roles.dummy",
+    "nodes.sumo.emission_tables",
+)
+"""What the fleet's zygote imports: every node kind the launchers start per car or zone (and the
+SUMO emission tables the demo's vehicles read their cost curves from)."""
 READY_TIMEOUT_S = 60.0
 """How long the zygote may take to import (a loaded machine: several seconds)."""
 REPLY_TIMEOUT_S = 10.0

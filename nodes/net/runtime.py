@@ -51,6 +51,9 @@ MAX_CERT_REPLIES = 64
 """Replies examined per fetch (each costs a signature check); a squatter's flood stops there."""
 PARK_SENDERS = 256
 PARK_PER_SENDER = 8
+PARK_HOLD_S = 2.5
+"""How long parked frames survive fetches of their sender's certificate that missed (each is
+asked for again after its back-off); then they are dropped and counted ``unknown_sender``."""
 LOG_FIRST = 20
 """Rejections of one reason logged one by one; after that one line in every LOG_EVERY."""
 LOG_EVERY = 1000
@@ -112,6 +115,7 @@ class NodeRuntime:
         self._tokens, self._tokens_at = float(FETCH_BURST), time.monotonic()
         self._parked_checked = 0.0
         self._parked: OrderedDict[str, list[Item]] = OrderedDict()
+        self._parked_at: dict[str, float] = {}  # sender -> when its first parked frame came
 
     @property
     def rejected(self) -> dict[str, int]:
@@ -203,8 +207,11 @@ class NodeRuntime:
             del self._inflight[node_id]
             self._replies.pop(node_id, None)
             if node_id not in self.directory:
-                for item in self._parked.pop(node_id, []):
-                    self.count("unknown_sender", f"{item.tag} from {node_id}: no valid certificate", item.payload)
+                if now - self._parked_at.get(node_id, now) >= PARK_HOLD_S or node_id not in self._parked:
+                    # Kept through the first misses: a loaded node can answer later than one fetch.
+                    self._parked_at.pop(node_id, None)
+                    for item in self._parked.pop(node_id, []):
+                        self.count("unknown_sender", f"{item.tag} from {node_id}: no valid certificate", item.payload)
                 if self.on_missing is not None:
                     self.on_missing(node_id)
                 pause = min(CERT_RETRY_S[1], 2 * self._misses.get(node_id, (0.0, CERT_RETRY_S[0] / 2))[1])
@@ -261,6 +268,7 @@ class NodeRuntime:
         self._replies.pop(node_id, None)
         self.roles[node_id] = cert.role
         parked = self._parked.pop(node_id, [])
+        self._parked_at.pop(node_id, None)
         if parked:
             self.inbox.release(parked)
         if self.on_admitted is not None:
@@ -277,9 +285,11 @@ class NodeRuntime:
         held = self._parked.get(sender)
         if held is None:
             if len(self._parked) >= PARK_SENDERS:
-                _, dropped = self._parked.popitem(last=False)
+                oldest, dropped = self._parked.popitem(last=False)
+                self._parked_at.pop(oldest, None)
                 self.counters.add("unknown_sender", len(dropped))
             held = self._parked[sender] = []
+            self._parked_at[sender] = time.monotonic()
         if len(held) >= PARK_PER_SENDER:
             self.counters.add("unknown_sender")
             return
