@@ -221,9 +221,11 @@ class Starter:
     ) -> Proc:
         """Start ``argv`` as :func:`nodes.launch.procs.spawn` would (same environment, own process
         group, stdout read for READY, stderr to ``stderr_path`` or a tail); forked from the
-        zygote when ``argv`` is ``[sys.executable, "-m", module, ...]`` and the zygote serves."""
+        zygote when ``argv`` is ``[sys.executable, "-m", module, ...]`` and the zygote serves
+        (any other command is spawned, the zygote kept for the next)."""
+        forkable = len(argv) >= 3 and argv[0] == sys.executable and argv[1] == "-m"
         with self._lock:
-            if self._sock is not None:
+            if self._sock is not None and forkable:
                 try:
                     proc = self._fork(list(argv), name, env, cwd, stderr_path)
                     self.forked += 1
@@ -240,8 +242,6 @@ class Starter:
         assert self._sock is not None
         if not self._ready:
             self._await_ready()
-        if len(argv) < 3 or argv[1] != "-m" or argv[0] != sys.executable:
-            raise ZygoteUnavailable(f"{name}: not a '-m MODULE' command of this interpreter")
         out_r, out_w = os.pipe()
         if stderr_path is not None:
             stderr_path.parent.mkdir(parents=True, exist_ok=True)

@@ -156,3 +156,13 @@ def test_spawn_method_never_forks(tmp_path: Path) -> None:
     finally:
         proc.stop()
         starter.close()
+
+
+def test_other_commands_are_spawned_and_the_zygote_kept(children: Children) -> None:
+    other = children.starter.spawn([sys.executable, "-c", "print('READY {}')"], "plain")
+    children.procs.append(other)
+    assert not isinstance(other.popen, ForkedChild)
+    assert other.wait(10.0) == 0
+    forked = children.start("exit", "0")
+    assert isinstance(forked.popen, ForkedChild) and children.starter.using_zygote
+    assert forked.wait(10.0) == 0
