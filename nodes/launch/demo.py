@@ -24,6 +24,7 @@ from mpccsas.errors import ConfigError, MpccsasError
 from nodes.launch.demo_report import build_report, draw_plots
 from nodes.launch.fleet import BASE_ID, DUMMY_ID, OBSERVER_ID, Fleet
 from nodes.launch.procs import Proc, embedded_router, spawn
+from nodes.launch.starter import METHODS
 from nodes.net import lifecycle, topics, zconfig
 from nodes.net.output import console, write_json
 from nodes.net.runtime import Item, NodeRuntime
@@ -44,6 +45,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, default=Path("configs/highway.toml"), help="highway TOML")
     parser.add_argument("--realtime", action="store_true", help="step SUMO on the wall clock, not in lockstep")
     parser.add_argument("--log-level", default="WARNING", help="log level of the launcher and the nodes")
+    parser.add_argument("--start", choices=METHODS, default="zygote",
+                        help="vehicle processes forked from a pre-imported parent (default), or spawned")  # fmt: skip
 
 
 def type_models(cfg: HighwayConfig) -> dict[str, str]:
@@ -132,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
                 _run_child(baseline_argv, "bridge-baseline", logs, 600)
             endpoint, _router = stack.enter_context(embedded_router(logs))
             fleet = Fleet(zone, args.config, [endpoint], out, zone.period_s, args.log_level,
-                          advice_to=(BRIDGE_ID, OBSERVER_ID))  # fmt: skip
+                          advice_to=(BRIDGE_ID, OBSERVER_ID), start_method=args.start)  # fmt: skip
             stack.callback(fleet.stop)
             schedule = ("--schedule", "period") if args.realtime else ("--schedule", "step")
             fleet.start_services(min_members=1, extra_base_args=schedule)
@@ -170,6 +173,7 @@ def run(args: argparse.Namespace) -> int:
         wall_s=time.monotonic() - t0,
     )  # fmt: skip
     report["events"] = fleet.events
+    report["start"] = {"method": fleet.start_method, "forked": fleet.starter.forked, "spawned": fleet.starter.spawned}
     write_json(out / "report.json", report)
     plots = draw_plots(report, baseline, advised, out)
     _print_summary(report, out, plots)

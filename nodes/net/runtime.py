@@ -12,8 +12,10 @@ bug: :func:`run_loop` logs it with the frame's digest, counts it as ``internal``
 Certificates: a frame from a sender whose key we lack is parked (bounded) and the certificate is
 fetched in the background, rate-limited, the first valid reply winning (a squatting queryable on
 ``cert/<id>`` that never answers, or answers junk, cannot hold the fetch up while the real node
-answers); parked frames are released once the key is in. Only :meth:`NodeRuntime.ensure_keys`
-waits, for ids a verified announce names, and at most :data:`CERT_FETCH_TIMEOUT_S`.
+answers); parked frames are released once the key is in (they survive fetches that miss for
+:data:`PARK_HOLD_S`). Only :meth:`NodeRuntime.ensure_keys` waits, and only as long as its caller
+says (vehicles start the fetches for the peers a verified announce names without waiting, and
+hold the announce until they are in; a launcher waits at most :data:`CERT_FETCH_TIMEOUT_S`).
 """
 
 from __future__ import annotations

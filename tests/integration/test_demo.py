@@ -48,7 +48,7 @@ DURATION_S = 90.0
 DEMO_TIMEOUT_S = 120.0  # the demo itself takes ~15 s; SUMO, 20 processes and plots on 2 cores
 TEST_TIMEOUT_S = 180.0  # pytest-timeout: the module fixture runs inside the first test's budget
 MARK_ENV = "MPCCSAS_TEST_DEMO_RUN"
-SERVICES = frozenset({"base", "dummy", "router", "bridge", "bridge-baseline"})
+SERVICES = frozenset({"base", "dummy", "router", "bridge", "bridge-baseline", "zygote"})
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 SETTLE_S = 6.0
 """Time a newly advised car needs to reach the advice: from ~140 to 67 km/h at SUMO's default
@@ -233,6 +233,9 @@ def test_cars_check_in_with_their_own_process_and_check_out(demo: DemoRun) -> No
     logs = {p.stem for p in (demo.out / "logs").glob("*.log")}
     assert logs - SERVICES == set(car_type)
     assert {p.stem for p in (demo.out / "keys").glob("*.key")} >= set(car_type)
+    # Every check-in was forked from the pre-imported zygote (no fresh interpreter per car).
+    assert report["start"]["method"] == "zygote"
+    assert report["start"]["forked"] >= vehicles["checked_in"] and report["start"]["spawned"] == 0
     pids = {}
     for car in car_type:
         found = set(re.findall(r"vehicle\[(\d+)\]", (demo.out / "logs" / f"{car}.log").read_text()))
