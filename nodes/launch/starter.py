@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from nodes.launch.procs import REPO_ROOT, Proc, child_environment, spawn
+from nodes.launch.zygote import ARGV_ROOM
 
 ZYGOTE_MODULE = "nodes.launch.zygote"
 NODE_MODULES = (
@@ -169,7 +170,8 @@ class Starter:
         if not become_subreaper():
             raise ZygoteUnavailable("this process cannot become a child subreaper")
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-        argv = [sys.executable, "-m", ZYGOTE_MODULE, "--fd", str(theirs.fileno()), "--label", label]
+        argv = [sys.executable, "-m", ZYGOTE_MODULE, "--fd", str(theirs.fileno()), "--label", label,
+                "--room", " " * ARGV_ROOM]  # fmt: skip
         for module in preload:
             argv += ["--preload", module]
         log_path.parent.mkdir(parents=True, exist_ok=True)

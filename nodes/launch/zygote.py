@@ -20,7 +20,9 @@ survives; the zygote checks it has exactly one before every fork, and keeps Open
 thread, which otherwise starts a pool at ``import numpy``), random state (Python's ``random``
 reseeds in the child by itself; numpy's legacy global state is reseeded here; the nodes draw
 shares from ``os.urandom`` and PyNaCl reads the OS RNG, neither holds state in the process).
-What the children do share: the interpreter's startup settings (hash seed, ``PYTHON*``
+A forked node shows its own argv as its command line (written over the zygote's, which is
+padded for it) and its id as its thread name. What the children do share: the interpreter's
+startup settings (hash seed, ``PYTHON*``
 variables read at start-up) are the zygote's.
 """
 
@@ -28,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import ctypes
 import gc
 import importlib
 import json
@@ -93,6 +96,28 @@ def run_module(module: str, args: list[str]) -> int:
     return 0
 
 
+ARGV_ROOM = 4096
+"""Bytes of padding in the zygote's own command line, so a forked node can write its argv there."""
+
+
+def set_cmdline(argv: list[str]) -> bool:
+    """Show ``argv`` as this process's command line (``/proc/self/cmdline``, what ``ps`` and
+    the tests' process scans read), as setproctitle does: the kernel shows the memory the
+    original argv was in, which Python no longer reads. Cut to fit; whether it worked."""
+    try:
+        stat = Path("/proc/self/stat").read_text()
+        fields = stat[stat.rindex(")") + 2 :].split()
+        start, end = int(fields[45]), int(fields[46])  # arg_start, arg_end (fields 48, 49)
+    except (OSError, ValueError, IndexError):
+        return False
+    room = end - start
+    if room <= 1:
+        return False
+    data = b"\0".join(a.encode(errors="replace") for a in argv)[: room - 1]
+    ctypes.memmove(start, data.ljust(room, b"\0"), room)  # ends in NUL: nothing is read past it
+    return True
+
+
 def _child(request: dict[str, Any], fds: list[int], sync_w: int, sock: socket.socket) -> None:
     """The forked node: own session and group, its stdio, its environment; never returns."""
     code = 1
@@ -105,6 +130,7 @@ def _child(request: dict[str, Any], fds: list[int], sync_w: int, sock: socket.so
         os.dup2(fds[1], 2)
         for fd in {devnull, *fds} - {0, 1, 2}:
             os.close(fd)
+        set_cmdline(list(request["argv"]))  # before the launcher learns the pid: scans see the node
         os.write(sync_w, str(os.getpid()).encode())  # the group exists: the launcher may signal it
         os.close(sync_w)
         signal.pthread_sigmask(signal.SIG_SETMASK, set())
@@ -196,6 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fd", type=int, required=True, help="the launcher's SOCK_SEQPACKET socket")
     parser.add_argument("--preload", action="append", default=[], metavar="MODULE", help="import once (repeatable)")
     parser.add_argument("--label", default="", help="what this zygote serves (shown in process listings)")
+    parser.add_argument("--room", default="", help="padding: room for a forked node's command line")
     args = parser.parse_args(argv)
     sock = socket.socket(fileno=args.fd)
     for name in THREAD_ENV:

@@ -12,8 +12,8 @@ bug: :func:`run_loop` logs it with the frame's digest, counts it as ``internal``
 Certificates: a frame from a sender whose key we lack is parked (bounded) and the certificate is
 fetched in the background, rate-limited, the first valid reply winning (a squatting queryable on
 ``cert/<id>`` that never answers, or answers junk, cannot hold the fetch up while the real node
-answers); parked frames are released once the key is in (they survive fetches that miss for
-:data:`PARK_HOLD_S`). Only :meth:`NodeRuntime.ensure_keys` waits, and only as long as its caller
+answers); parked frames are released once the key is in (a named peer's survive fetches that
+miss for :data:`PARK_HOLD_S`). Only :meth:`NodeRuntime.ensure_keys` waits, and only as long as its caller
 says (vehicles start the fetches for the peers a verified announce names without waiting, and
 hold the announce until they are in; a launcher waits at most :data:`CERT_FETCH_TIMEOUT_S`).
 """
@@ -54,8 +54,9 @@ MAX_CERT_REPLIES = 64
 PARK_SENDERS = 256
 PARK_PER_SENDER = 8
 PARK_HOLD_S = 2.5
-"""How long parked frames survive fetches of their sender's certificate that missed (each is
-asked for again after its back-off); then they are dropped and counted ``unknown_sender``."""
+"""How long the parked frames of a sender that :meth:`NodeRuntime.ensure_keys` was asked for (a
+peer a verified announce names) survive fetches of its certificate that miss; then they are
+dropped and counted ``unknown_sender``, as a stranger's are at the first miss."""
 LOG_FIRST = 20
 """Rejections of one reason logged one by one; after that one line in every LOG_EVERY."""
 LOG_EVERY = 1000
@@ -117,7 +118,7 @@ class NodeRuntime:
         self._tokens, self._tokens_at = float(FETCH_BURST), time.monotonic()
         self._parked_checked = 0.0
         self._parked: OrderedDict[str, list[Item]] = OrderedDict()
-        self._parked_at: dict[str, float] = {}  # sender -> when its first parked frame came
+        self._expected: dict[str, float] = {}  # id a verified message named -> keep its frames until
 
     @property
     def rejected(self) -> dict[str, int]:
@@ -177,9 +178,14 @@ class NodeRuntime:
         missing = [i for i in dict.fromkeys(ids) if i not in self.directory]
         if not missing:
             return []
+        now = time.monotonic()
+        if len(self._expected) > MAX_WANTED:
+            self._expected = {i: t for i, t in self._expected.items() if t > now}
         for node_id in missing:
-            if valid_id(node_id) and node_id not in self._inflight:
-                self._start_fetch(node_id)
+            if valid_id(node_id):
+                self._expected.setdefault(node_id, now + PARK_HOLD_S)
+                if node_id not in self._inflight:
+                    self._start_fetch(node_id)
         deadline = time.monotonic() + timeout
         while any(i not in self.directory and i in self._inflight for i in missing):
             item = self.inbox.get_control(deadline - time.monotonic(), accept="_cert")
@@ -209,9 +215,10 @@ class NodeRuntime:
             del self._inflight[node_id]
             self._replies.pop(node_id, None)
             if node_id not in self.directory:
-                if now - self._parked_at.get(node_id, now) >= PARK_HOLD_S or node_id not in self._parked:
-                    # Kept through the first misses: a loaded node can answer later than one fetch.
-                    self._parked_at.pop(node_id, None)
+                if self._expected.get(node_id, 0.0) <= now:
+                    # A peer a verified announce named keeps its frames through the first misses
+                    # (a loaded node can answer later than one fetch); a stranger's go at once.
+                    self._expected.pop(node_id, None)
                     for item in self._parked.pop(node_id, []):
                         self.count("unknown_sender", f"{item.tag} from {node_id}: no valid certificate", item.payload)
                 if self.on_missing is not None:
@@ -270,7 +277,7 @@ class NodeRuntime:
         self._replies.pop(node_id, None)
         self.roles[node_id] = cert.role
         parked = self._parked.pop(node_id, [])
-        self._parked_at.pop(node_id, None)
+        self._expected.pop(node_id, None)
         if parked:
             self.inbox.release(parked)
         if self.on_admitted is not None:
@@ -287,11 +294,9 @@ class NodeRuntime:
         held = self._parked.get(sender)
         if held is None:
             if len(self._parked) >= PARK_SENDERS:
-                oldest, dropped = self._parked.popitem(last=False)
-                self._parked_at.pop(oldest, None)
+                _, dropped = self._parked.popitem(last=False)
                 self.counters.add("unknown_sender", len(dropped))
             held = self._parked[sender] = []
-            self._parked_at[sender] = time.monotonic()
         if len(held) >= PARK_PER_SENDER:
             self.counters.add("unknown_sender")
             return

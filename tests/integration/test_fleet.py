@@ -354,8 +354,9 @@ def test_interrupted_fleet_cli_leaves_no_process(procs: ProcSet, run: FleetRun, 
     )  # fmt: skip
     alive = {watch.wait_event("alive", FLEET_READY_S)["key"] for _ in CASE1_IDS}
     assert alive == {f"mpccsas/zone-0/member/{v}" for v in CASE1_IDS}
-    # Base, dummy and six vehicles are running (so the scan below can see a leftover).
-    assert len(set(harness.live_pids_mentioning(str(out))) - {cli.pid}) == 8
+    # Base, dummy, six vehicles and the zygote they were forked from are running (so the scan
+    # below can see a leftover).
+    assert len(set(harness.live_pids_mentioning(str(out))) - {cli.pid}) == 9
 
     cli.send_signal(signal.SIGTERM)
     assert cli.wait(CLI_EXIT_S) == 130

@@ -90,6 +90,9 @@ def test_sigterm_stops_a_forked_node(children: Children) -> None:
     proc = children.start("serve")
     proc.wait_ready(READY_S)
     assert proc.returncode is None
+    # Its command line is its own argv (what ps and the tests' process scans read), not the zygote's.
+    shown = [a for a in Path(f"/proc/{proc.pid}/cmdline").read_bytes().split(b"\0") if a]
+    assert shown == [a.encode() for a in argv("serve")]
     assert proc.stop(timeout=10.0) == 0
     assert not proc.group_alive()
 
