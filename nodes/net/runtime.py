@@ -173,26 +173,30 @@ class NodeRuntime:
 
     def ensure_keys(self, ids: Iterable[str], timeout: float = CERT_FETCH_TIMEOUT_S) -> list[str]:
         """Fetch the certificates of those of ``ids`` we lack, all at once, waiting up to
-        ``timeout`` s; returns the ids still unknown (not reachable, invalid ids, or forged
-        certificates). For ids a verified message names: it bypasses the fetch rate limit."""
-        missing = [i for i in dict.fromkeys(ids) if i not in self.directory]
-        if not missing:
-            return []
+        ``timeout`` s (0: start the fetches and return); a fetch that ends without a valid reply
+        is started again while time remains. Returns the ids still unknown (not reachable,
+        invalid ids, or forged certificates). For ids a verified message (or the node's own
+        configuration) names: it bypasses the fetch rate limit and the back-off."""
+        missing = [i for i in dict.fromkeys(ids) if i not in self.directory and valid_id(i)]
         now = time.monotonic()
         if len(self._expected) > MAX_WANTED:
             self._expected = {i: t for i, t in self._expected.items() if t > now}
         for node_id in missing:
-            if valid_id(node_id):
-                self._expected.setdefault(node_id, now + PARK_HOLD_S)
-                if node_id not in self._inflight:
+            self._expected.setdefault(node_id, now + PARK_HOLD_S)
+        deadline = now + timeout
+        while True:
+            pending = [i for i in missing if i not in self.directory]
+            now = time.monotonic()
+            for node_id in pending:
+                if self._inflight.get(node_id, 0.0) <= now:  # none yet, or over without a valid reply
+                    self._inflight.pop(node_id, None)
                     self._start_fetch(node_id)
-        deadline = time.monotonic() + timeout
-        while any(i not in self.directory and i in self._inflight for i in missing):
-            item = self.inbox.get_control(deadline - time.monotonic(), accept="_cert")
-            if item is None:
+            if not pending or now >= deadline:
                 break
-            self._on_cert_reply(item)
-        return [i for i in missing if i not in self.directory]
+            item = self.inbox.get_control(min(deadline - now, CERT_FETCH_TIMEOUT_S), accept="_cert")
+            if item is not None:
+                self._on_cert_reply(item)
+        return [i for i in dict.fromkeys(ids) if i not in self.directory]
 
     def request_keys(self, ids: Iterable[str]) -> None:
         """Fetch in the background (rate-limited) the certificates of those of ``ids`` we lack."""

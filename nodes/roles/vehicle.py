@@ -36,6 +36,9 @@ peers it names. The loop goes on meanwhile: a fresh fleet's first round has ever
 for its neighbours' keys at once, and on a loaded machine a reply can take longer than one
 fetch (CERT_FETCH_TIMEOUT_S); a fetch that missed is started again until then."""
 KEY_RECHECK_S = 0.05
+DRIVER_KEYS_S = 3.0
+"""Longest a vehicle waits at start-up, before it checks in, for the certificates of the drivers
+it seals its advice to (``--advice-to``)."""
 MAX_WAIT_S = 1.0
 """Longest the loop blocks without a message; a stop signal delivered to one of zenoh's
 threads is only acted on when the main thread wakes."""
@@ -245,8 +248,14 @@ def serve(args: argparse.Namespace, role: str, make_machine: MachineFactory, rad
             if radio is not None:
                 node.radio = radio
                 rt.subscribe(topics.graph(args.zone), "graph")
-            rt.request_keys([args.base_id, *advice_to])
             rt.serve_certificate()
+            rt.request_keys([args.base_id])
+            # The drivers' keys before the check-in: a forked vehicle is a member within a
+            # fraction of a second, and its first advice must not find the key still missing.
+            missing = rt.ensure_keys(advice_to, timeout=DRIVER_KEYS_S)
+            if missing:
+                log.warning("no certificate yet for %s; asking again in the background", missing)
+                rt.request_keys(missing)
             if role == "vehicle":
                 # After the certificate queryable: whoever sees the token can fetch our key.
                 rt.declare_member_token()
