@@ -33,6 +33,9 @@ EXCLUDE_AFTER = 2
 EXCLUDE_S = 30.0
 MAX_PENDING = 4096
 CERT_RETRY_PASS_S = 0.25
+CERT_MISSES = 5
+"""Fetches of a token holder's certificate before it is given up (0.25 + 0.5 + 1 + 2 s of back-off:
+a vehicle slow to answer on a loaded machine is still found)."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -99,6 +102,8 @@ class BaseNode:
     excluded_until: dict[str, float] = field(default_factory=dict)
     transcript: Transcript | None = None
     retry_at: float = 0.0
+    cert_misses: dict[str, int] = field(default_factory=dict)
+    """Token holder -> certificate fetches that ended without a valid certificate."""
     """When :meth:`_retry_uncertified` next looks at the token holders still without a certificate."""
     sat_out: int = 0
     """Member-rounds left out because the vehicles' policy would refuse them (no vehicle to
@@ -141,6 +146,7 @@ class BaseNode:
                 self.rt.request_keys([node_id])
             return
         self.tokens.discard(node_id)
+        self.cert_misses.pop(node_id, None)
         if node_id not in self.members:
             return  # a token we never admitted went away: membership did not change
         self.members.discard(node_id)
@@ -152,6 +158,7 @@ class BaseNode:
     def _admit(self, node_id: str, role: str) -> None:
         """A certificate came in: a token holder with a vehicle certificate becomes a member."""
         self.pending.discard(node_id)
+        self.cert_misses.pop(node_id, None)
         if node_id not in self.tokens or node_id in self.members:
             return
         # Only vehicles are members: anyone may declare a token, and one for the dummy, the
@@ -164,6 +171,8 @@ class BaseNode:
         self._membership_changed()
 
     def _uncertified(self, node_id: str) -> None:
+        if node_id in self.tokens:
+            self.cert_misses[node_id] = self.cert_misses.get(node_id, 0) + 1
         if node_id in self.pending:
             self.pending.discard(node_id)
             self.rt.count("unknown_sender", f"member {node_id}: no valid vehicle certificate; not admitted")
@@ -171,11 +180,13 @@ class BaseNode:
     def _retry_uncertified(self, now: float) -> None:
         """Ask again for the certificates of token holders not admitted yet: a fetch misses when
         a loaded vehicle answers late, and that vehicle must not stay out for good. The
-        runtime's per-id back-off (up to 5 s) and rate limit bound what a stranger's token costs."""
+        runtime's per-id back-off (0.25 s, doubling) and rate limit, and at most CERT_MISSES
+        fetches per id, bound what a stranger's token costs."""
         if now < self.retry_at:
             return
         self.retry_at = now + CERT_RETRY_PASS_S
-        waiting = [i for i in self.tokens if i not in self.members and not self.rt.knows(i)]
+        waiting = [i for i in self.tokens if i not in self.members and not self.rt.knows(i)
+                   and self.cert_misses.get(i, 0) < CERT_MISSES]  # fmt: skip
         self.rt.request_keys(waiting[:MAX_PENDING])
 
     def _membership_changed(self) -> None:
