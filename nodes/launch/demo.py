@@ -25,6 +25,7 @@ from nodes.launch import demo_compare
 from nodes.launch.demo_report import build_report, draw_plots
 from nodes.launch.fleet import BASE_ID, DUMMY_ID, OBSERVER_ID, Fleet
 from nodes.launch.procs import Proc, embedded_router, spawn
+from nodes.launch.starter import METHODS
 from nodes.net import lifecycle, topics, zconfig
 from nodes.net.output import console, write_json
 from nodes.net.runtime import Item, NodeRuntime
@@ -54,6 +55,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--static-limit", type=float, default=demo_compare.DEFAULT_STATIC_LIMIT_KMH, metavar="KMH",
                         help="the fixed static limit the advice is compared with (default 100 km/h)")  # fmt: skip
     parser.add_argument("--log-level", default="WARNING", help="log level of the launcher and the nodes")
+    parser.add_argument("--start", choices=METHODS, default="zygote",
+                        help="vehicle processes forked from a pre-imported parent (default), or spawned")  # fmt: skip
 
 
 def type_models(cfg: HighwayConfig) -> dict[str, str]:
@@ -144,7 +147,7 @@ def run(args: argparse.Namespace) -> int:
                 _run_child(baseline_argv, "bridge-baseline", logs, 600)
             endpoint, _router = stack.enter_context(embedded_router(logs))
             fleet = Fleet(zone, args.config, [endpoint], out, zone.period_s, args.log_level,
-                          advice_to=(BRIDGE_ID, OBSERVER_ID))  # fmt: skip
+                          advice_to=(BRIDGE_ID, OBSERVER_ID), start_method=args.start)  # fmt: skip
             stack.callback(fleet.stop)
             schedule = ("--schedule", "period") if args.realtime else ("--schedule", "step")
             fleet.start_services(min_members=1, extra_base_args=schedule)
@@ -191,6 +194,7 @@ def run(args: argparse.Namespace) -> int:
     report["events"] = fleet.events
     report["v2v"] = fleet.traffic()
     report["compare"] = compare
+    report["start"] = {"method": fleet.start_method, "forked": fleet.starter.forked, "spawned": fleet.starter.spawned}
     write_json(out / "report.json", report)
     plots = draw_plots(report, baseline, advised, out)
     if compare:

@@ -12,8 +12,10 @@ bug: :func:`run_loop` logs it with the frame's digest, counts it as ``internal``
 Certificates: a frame from a sender whose key we lack is parked (bounded) and the certificate is
 fetched in the background, rate-limited, the first valid reply winning (a squatting queryable on
 ``cert/<id>`` that never answers, or answers junk, cannot hold the fetch up while the real node
-answers); parked frames are released once the key is in. Only :meth:`NodeRuntime.ensure_keys`
-waits, for ids a verified announce names, and at most :data:`CERT_FETCH_TIMEOUT_S`.
+answers); parked frames are released once the key is in (a named peer's survive fetches that
+miss for :data:`PARK_HOLD_S`). Only :meth:`NodeRuntime.ensure_keys` waits, and only as long as its caller
+says (vehicles start the fetches for the peers a verified announce names without waiting, and
+hold the announce until they are in; a launcher waits at most :data:`CERT_FETCH_TIMEOUT_S`).
 """
 
 from __future__ import annotations
@@ -51,6 +53,10 @@ MAX_CERT_REPLIES = 64
 """Replies examined per fetch (each costs a signature check); a squatter's flood stops there."""
 PARK_SENDERS = 256
 PARK_PER_SENDER = 8
+PARK_HOLD_S = 2.5
+"""How long the parked frames of a sender that :meth:`NodeRuntime.ensure_keys` was asked for (a
+peer a verified announce names) survive fetches of its certificate that miss; then they are
+dropped and counted ``unknown_sender``, as a stranger's are at the first miss."""
 LOG_FIRST = 20
 """Rejections of one reason logged one by one; after that one line in every LOG_EVERY."""
 LOG_EVERY = 1000
@@ -114,6 +120,7 @@ class NodeRuntime:
         self._tokens, self._tokens_at = float(FETCH_BURST), time.monotonic()
         self._parked_checked = 0.0
         self._parked: OrderedDict[str, list[Item]] = OrderedDict()
+        self._expected: dict[str, float] = {}  # id a verified message named -> keep its frames until
 
     @property
     def rejected(self) -> dict[str, int]:
@@ -168,21 +175,30 @@ class NodeRuntime:
 
     def ensure_keys(self, ids: Iterable[str], timeout: float = CERT_FETCH_TIMEOUT_S) -> list[str]:
         """Fetch the certificates of those of ``ids`` we lack, all at once, waiting up to
-        ``timeout`` s; returns the ids still unknown (not reachable, invalid ids, or forged
-        certificates). For ids a verified message names: it bypasses the fetch rate limit."""
-        missing = [i for i in dict.fromkeys(ids) if i not in self.directory]
-        if not missing:
-            return []
+        ``timeout`` s (0: start the fetches and return); a fetch that ends without a valid reply
+        is started again while time remains. Returns the ids still unknown (not reachable,
+        invalid ids, or forged certificates). For ids a verified message (or the node's own
+        configuration) names: it bypasses the fetch rate limit and the back-off."""
+        missing = [i for i in dict.fromkeys(ids) if i not in self.directory and valid_id(i)]
+        now = time.monotonic()
+        if len(self._expected) > MAX_WANTED:
+            self._expected = {i: t for i, t in self._expected.items() if t > now}
         for node_id in missing:
-            if valid_id(node_id) and node_id not in self._inflight:
-                self._start_fetch(node_id)
-        deadline = time.monotonic() + timeout
-        while any(i not in self.directory and i in self._inflight for i in missing):
-            item = self.inbox.get_control(deadline - time.monotonic(), accept="_cert")
-            if item is None:
+            self._expected.setdefault(node_id, now + PARK_HOLD_S)
+        deadline = now + timeout
+        while True:
+            pending = [i for i in missing if i not in self.directory]
+            now = time.monotonic()
+            for node_id in pending:
+                if self._inflight.get(node_id, 0.0) <= now:  # none yet, or over without a valid reply
+                    self._inflight.pop(node_id, None)
+                    self._start_fetch(node_id)
+            if not pending or now >= deadline:
                 break
-            self._on_cert_reply(item)
-        return [i for i in missing if i not in self.directory]
+            item = self.inbox.get_control(min(deadline - now, CERT_FETCH_TIMEOUT_S), accept="_cert")
+            if item is not None:
+                self._on_cert_reply(item)
+        return [i for i in dict.fromkeys(ids) if i not in self.directory]
 
     def request_keys(self, ids: Iterable[str]) -> None:
         """Fetch in the background (rate-limited) the certificates of those of ``ids`` we lack."""
@@ -205,8 +221,12 @@ class NodeRuntime:
             del self._inflight[node_id]
             self._replies.pop(node_id, None)
             if node_id not in self.directory:
-                for item in self._parked.pop(node_id, []):
-                    self.count("unknown_sender", f"{item.tag} from {node_id}: no valid certificate", item.payload)
+                if self._expected.get(node_id, 0.0) <= now:
+                    # A peer a verified announce named keeps its frames through the first misses
+                    # (a loaded node can answer later than one fetch); a stranger's go at once.
+                    self._expected.pop(node_id, None)
+                    for item in self._parked.pop(node_id, []):
+                        self.count("unknown_sender", f"{item.tag} from {node_id}: no valid certificate", item.payload)
                 if self.on_missing is not None:
                     self.on_missing(node_id)
                 pause = min(CERT_RETRY_S[1], 2 * self._misses.get(node_id, (0.0, CERT_RETRY_S[0] / 2))[1])
@@ -263,6 +283,7 @@ class NodeRuntime:
         self._replies.pop(node_id, None)
         self.roles[node_id] = cert.role
         parked = self._parked.pop(node_id, [])
+        self._expected.pop(node_id, None)
         if parked:
             self.inbox.release(parked)
         if self.on_admitted is not None:

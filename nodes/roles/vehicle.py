@@ -33,6 +33,15 @@ from nodes.roles.topology import RadioTruth, graph_check
 
 GRAPH_WAIT_S = 0.5
 """Longest an announce waits for the bridge's graph of its epoch (bridge topology)."""
+KEY_WAIT_S = 2.5
+"""Longest an announce waits (at most half its round's timeout) for the certificates of the
+peers it names. The loop goes on meanwhile: a fresh fleet's first round has every vehicle ask
+for its neighbours' keys at once, and on a loaded machine a reply can take longer than one
+fetch (CERT_FETCH_TIMEOUT_S); a fetch that missed is started again until then."""
+KEY_RECHECK_S = 0.05
+DRIVER_KEYS_S = 3.0
+"""Longest a vehicle waits at start-up, before it checks in, for the certificates of the drivers
+it seals its advice to (``--advice-to``)."""
 MAX_WAIT_S = 1.0
 """Longest the loop blocks without a message; a stop signal delivered to one of zenoh's
 threads is only acted on when the main thread wakes."""
@@ -106,6 +115,13 @@ class ParticipantNode:
         self._loss_rng = random.Random(os.urandom(16))  # an emulated radio, not a secret
         self._held: tuple[Announce, str, float, float] | None = None
         """An announce waiting for the bridge graph of its epoch: (announce, sender, t_wall, until)."""
+        self._keys_held: tuple[Seat, str, float, float, list[str]] | None = None
+        """Our seat, while the certificates of the peers it names are fetched: (seat, sender,
+        t_wall, until, peers)."""
+        self._timeout_s = 2.0
+        """The last announce's round timeout (how long a seat may wait for keys: half of it)."""
+        """An announce waiting for its peers' certificates: (announce, sender, t_wall, until, peers)."""
+        rt.on_admitted = self._on_admitted
 
     def _lost(self, item: Item) -> bool:
         """Whether the emulated radio loses this V2V frame (``--v2v-loss``, or the bridge's
@@ -133,24 +149,44 @@ class ParticipantNode:
             return
         if isinstance(message, Seat) and sender == self.base_id and message.node == self.me:
             # Keys of everyone we exchange shares with, before the machine needs them (ids our
-            # seat names: worth a short wait; a stranger's frames never are). The places are
-            # our out-neighbours and the leader (its group key); the leader's seat lists all.
+            # seat names: worth a wait; a stranger's frames never are). The places are our
+            # out-neighbours and the leader (its group key); the leader's seat lists them all.
             peers = [*message.ins, *message.out, *(p.node for p in message.places), *message.members]
-            missing = self.rt.ensure_keys(peers)
-            if missing:
-                self.rt.log.warning("round %d: no certificate for %s", message.round_id, missing[:5])
-        if (
-            isinstance(message, Announce)
-            and sender == self.base_id
-            and self.radio is not None
-            and not self.radio.knows(message.epoch)
-        ):
-            # The bridge's graph of this epoch and the announce travel separately: wait a
-            # little for the graph (without it the policy refuses the round).
-            self._held = (message, sender, item.t_wall, time.monotonic() + GRAPH_WAIT_S)
-            self.rt.query(topics.graph(self.rt.zone), "graph", "graph")  # a late joiner missed it
+            if self.rt.ensure_keys(peers, timeout=0.0):  # fetches started; the loop goes on
+                until = time.monotonic() + min(KEY_WAIT_S, self._timeout_s / 2)
+                self._keys_held = (message, sender, item.t_wall, until, list(dict.fromkeys(peers)))
+                return
+            self._keys_held = None  # a newer seat replaces one still waiting
+            self.feed(message, sender, item.t_wall)
             return
+        if isinstance(message, Announce) and sender == self.base_id:
+            self._timeout_s = message.timeout_s
+            if self.radio is not None and not self.radio.knows(message.epoch):
+                # The bridge's graph of this epoch and the announce travel separately: wait a
+                # little for the graph (without it the policy refuses the round).
+                self._held = (message, sender, item.t_wall, time.monotonic() + GRAPH_WAIT_S)
+                self.rt.query(topics.graph(self.rt.zone), "graph", "graph")  # a late joiner missed it
+                return
         self.feed(message, sender, item.t_wall)
+
+    def _on_admitted(self, _node_id: str, _role: str) -> None:
+        self._check_keys(time.monotonic())
+
+    def _check_keys(self, now: float) -> None:
+        """Release the seat waiting for certificates once they are all in (or its time is up:
+        the machine then fails the round on the unknown peer); fetch again what missed."""
+        held = self._keys_held
+        if held is None:
+            return
+        seat, sender, t_wall, until, peers = held
+        missing = [p for p in peers if not self.rt.knows(p)]
+        if missing and now < until:
+            self.rt.ensure_keys(missing, timeout=0.0)  # restarts the fetches that are over
+            return
+        self._keys_held = None
+        if missing:
+            self.rt.log.warning("round %d: no certificate for %s", seat.round_id, missing[:5])
+        self.feed(seat, sender, t_wall)
 
     def _on_graph(self, item: Item) -> None:
         decoded = self.rt.decode_report(item, "graph")
@@ -223,13 +259,17 @@ class ParticipantNode:
 
     def on_tick(self) -> float:
         now = time.monotonic()
+        self._check_keys(now)
         held = self._held
         if held is not None and now >= held[3]:
             self._held = None
             self.feed(held[0], held[1], held[2])  # the policy refuses it: graph_unknown
         self.emit(self.machine.tick(now), time.time())
         deadline = self.machine.deadline()
-        return MAX_WAIT_S if deadline is None else min(max(deadline - now, 0.0) + 1e-3, MAX_WAIT_S)
+        wait = MAX_WAIT_S if deadline is None else min(max(deadline - now, 0.0) + 1e-3, MAX_WAIT_S)
+        if self._keys_held is not None:
+            wait = min(wait, KEY_RECHECK_S)  # a fetch that missed is started again
+        return wait
 
 
 def serve(args: argparse.Namespace, role: str, make_machine: MachineFactory, radio: RadioTruth | None = None) -> int:
@@ -258,8 +298,14 @@ def serve(args: argparse.Namespace, role: str, make_machine: MachineFactory, rad
             if radio is not None:
                 node.radio = radio
                 rt.subscribe(topics.graph(args.zone), "graph")
-            rt.request_keys([args.base_id, *advice_to])
             rt.serve_certificate()
+            rt.request_keys([args.base_id])
+            # The drivers' keys before the check-in: a forked vehicle is a member within a
+            # fraction of a second, and its first advice must not find the key still missing.
+            missing = rt.ensure_keys(advice_to, timeout=DRIVER_KEYS_S)
+            if missing:
+                log.warning("no certificate yet for %s; asking again in the background", missing)
+                rt.request_keys(missing)
             if role == "vehicle":
                 # After the certificate queryable: whoever sees the token can fetch our key.
                 rt.declare_member_token()
