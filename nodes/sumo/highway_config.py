@@ -202,7 +202,7 @@ class V2VConfig:
 
     range_m: float = 300.0
     range_spread_m: float = 100.0
-    per: tuple[tuple[float, float], ...] = ((0.0, 0.002), (200.0, 0.01), (300.0, 0.03), (400.0, 0.08))
+    per: tuple[tuple[float, float], ...] = ((0.0, 0.0), (250.0, 0.002), (350.0, 0.01), (400.0, 0.03))
     """Packet error rate of a V2V frame against the distance between the cars: (metres, rate)
     points, linear in between, flat beyond the ends; empty: a lossless radio."""
 
