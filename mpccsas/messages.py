@@ -260,54 +260,41 @@ class Seat:
             raise ValueError("too many places")
 
 
-def _check_sealed(m: Share | GroupKey | Nack) -> None:
-    _check_round(m.round_id)
-    _check_id("sender", m.sender)
-    _check_id("recipient", m.recipient)
-    if not isinstance(m.sealed, bytes) or not m.sealed:
-        raise ValueError("sealed payload must be non-empty bytes")
-
-
 @dataclass(frozen=True, slots=True)
-class Share:
+class _Sealed:
+    """Routing fields and one payload sealed to the recipient: the shape of every message that
+    goes from one member to another (each kind its own class, for the state machines' tables)."""
+
     round_id: int
     sender: str
     recipient: str
     sealed: bytes
-    """The share's Vector encoding, sealed to the recipient (see codec.encode_vector)."""
 
     def __post_init__(self) -> None:
-        _check_sealed(self)
+        _check_round(self.round_id)
+        _check_id("sender", self.sender)
+        _check_id("recipient", self.recipient)
+        if not isinstance(self.sealed, bytes) or not self.sealed:
+            raise ValueError("sealed payload must be non-empty bytes")
 
 
 @dataclass(frozen=True, slots=True)
-class GroupKey:
+class Share(_Sealed):
+    """One additive share: its Vector encoding, sealed to the recipient (see codec.encode_vector)."""
+
+
+@dataclass(frozen=True, slots=True)
+class GroupKey(_Sealed):
     """The round's group key, from the member set's leader (its smallest id) to one member,
     sealed to it: the members agree on their masks without the base station."""
 
-    round_id: int
-    sender: str
-    recipient: str
-    sealed: bytes
-
-    def __post_init__(self) -> None:
-        _check_sealed(self)
-
 
 @dataclass(frozen=True, slots=True)
-class Nack:
+class Nack(_Sealed):
     """ "Send me again what you sent me this round": from a member still waiting for a share
     (or the group key) to the one that owes it, sealed to it with an empty payload, so only
     that member could have asked and a router cannot replay it into another round. The answer
     is the very same sealed bytes, so a resend reveals nothing new."""
-
-    round_id: int
-    sender: str
-    recipient: str
-    sealed: bytes
-
-    def __post_init__(self) -> None:
-        _check_sealed(self)
 
 
 @dataclass(frozen=True, slots=True)

@@ -91,12 +91,6 @@ def round_mask(announce: Announce, group_key: bytes | None) -> masks.Mask:
     )
 
 
-def leader(announce: Announce) -> str:
-    """Who draws the member set's group key: its smallest id, seat 0 of the roster (each
-    member's seat proves the leader's place)."""
-    return announce.leader
-
-
 def seat_problem(a: Announce, seat: Seat, me: str) -> str | None:
     """Why ``seat`` is not ``me``'s place in ``a``'s roster (None: it is). Checks the Merkle
     path of the seat and of every place it names, that every out-neighbour has a place, the

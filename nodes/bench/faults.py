@@ -257,7 +257,7 @@ class _Tracker:
         self.tokens: list[tuple[float, str, str]] = []  # (wall time, id, "put"|"delete")
 
     def pump(self) -> None:
-        from nodes.launch.fleet import ADVICE_GRACE_S
+        from nodes.launch.fleet import record_finished
         from nodes.net import topics
 
         item = self.observer.rt.next_item(0.05)
@@ -267,15 +267,8 @@ class _Tracker:
             else:
                 self.observer.handle(item)
             item = self.observer.rt.next_item(0.0)
-        now = time.monotonic()
-        for rid, view in sorted(self.observer.rounds.items()):
-            if rid in self.done or view.report is None:
-                continue
-            if view.complete() or now - view.reported_at > ADVICE_GRACE_S:
-                record = self.fleet.record(view)
-                record["adopted"] = {m: a["speed"] for m, a in view.advice.items()}
-                self.done[rid] = record
-                _emit("round", **record)
+        for record in record_finished(self.fleet, self.observer, self.done):
+            _emit("round", **record)
 
     def wait_for(self, condition: Callable[[], bool], what: str) -> None:
         while not condition():

@@ -377,14 +377,9 @@ def scale(
     entries = []
     for n in ns:
         progress(f"fake-link round of {n} vehicles")
-        fleet = paper_vehicles(n)
-        ids = [v for v, _ in fleet]
-        rng = np.random.default_rng(SEED)
-        keyrings = make_keyrings([*ids, BASE_ID], rng)
-        draw = numpy_source(rng)
-        machines = {v: VehicleMachine(v, BASE_ID, model, keyrings[v], draw) for v, model in fleet}
         params = dataclasses.replace(_params(m), mask=MaskMode.GROUP)
-        link = FakeLink(BaseStationMachine(BASE_ID, params), keyrings, dict(machines))
+        deployment = _fake_link(paper_vehicles(n), params, np.random.default_rng(SEED))
+        ids, link = deployment.ids, deployment.link
         graph = build_graph(sorted(ids), GraphConfig("random-out", out_degree, SEED), 1, None)
         times: list[float] = []
         outcome = RoundOutcome()

@@ -304,7 +304,22 @@ class Fleet:
             "advice_agree": agree, "dummy_used": rep["dummy"] is not None,
             "min_coalition": rep.get("min_coalition"), "exposed_to_base": rep.get("exposed_to_base", []),
             "t_announce": rep.get("t_announce"), "t_end": rep.get("t_end"),
+            "adopted": {m: a["speed"] for m, a in view.advice.items()},
         }  # fmt: skip
+
+
+def record_finished(fleet: Fleet, observer: Observer, done: dict[int, dict[str, Any]]) -> list[dict[str, Any]]:
+    """Record, into ``done``, every observed round that is over: reported, and its advice all in
+    or past ADVICE_GRACE_S. Returns the records it added, in round order."""
+    now = time.monotonic()
+    added = []
+    for rid, view in sorted(observer.rounds.items()):
+        if rid in done or view.report is None:
+            continue
+        if view.complete() or now - view.reported_at > ADVICE_GRACE_S:
+            done[rid] = fleet.record(view)
+            added.append(done[rid])
+    return added
 
 
 def collect(
@@ -326,12 +341,7 @@ def collect(
                 )  # fmt: skip
             fleet.watch()
             observer.poll(0.05)
-            now = time.monotonic()
-            for rid, view in sorted(observer.rounds.items()):
-                if rid in done or view.report is None:
-                    continue
-                if view.complete() or now - view.reported_at > ADVICE_GRACE_S:
-                    done[rid] = fleet.record(view)
+            record_finished(fleet, observer, done)
             ok = sum(1 for r in done.values() if r["status"] == "ok")
             if progress:
                 status.update(f"rounds ok {ok}/{rounds}, aborted {len(done) - ok}")

@@ -257,18 +257,11 @@ class _Rounds:
         self.done: dict[int, dict[str, Any]] = {}
 
     def pump(self) -> None:
-        from nodes.launch.fleet import ADVICE_GRACE_S
+        from nodes.launch.fleet import record_finished
 
         self.observer.poll(0.05)
-        now = time.monotonic()
-        for rid, view in sorted(self.observer.rounds.items()):
-            if rid in self.done or view.report is None:
-                continue
-            if view.complete() or now - view.reported_at > ADVICE_GRACE_S:
-                record = self.fleet.record(view)
-                record["adopted"] = {m: a["speed"] for m, a in view.advice.items()}
-                self.done[rid] = record
-                _emit("round", **record)
+        for record in record_finished(self.fleet, self.observer, self.done):
+            _emit("round", **record)
 
     def wait_for(self, condition: Callable[[], bool], what: str) -> None:
         while not condition():

@@ -14,7 +14,7 @@ certificates), declares two queryables on ``mpccsas/<zone>/cert/*``, one holding
 without a reply (a certificate fetch waits for its whole timeout), one replying junk certificates,
 and then for ``--duration`` seconds, evenly paced:
 
-- puts ``--per-kind`` hostile frames on each key kind of :data:`KINDS` (share and advice keys:
+- puts ``--per-kind`` hostile frames on each key kind of :data:`KINDS` (share, seat, nack and advice keys:
   the ``--ids`` and fresh random ids), each of a family of :data:`FAMILIES`, among them a few
   scheduled huge (< 8 MiB) and oversized (> 8 MiB) ones per kind (:data:`SCHEDULED`);
 - declares member liveliness tokens for :data:`TOKENS` fresh ids, each undeclared after
@@ -49,7 +49,9 @@ import zenoh
 from nodes.net import lifecycle, topics, zconfig
 from nodes.net.output import write_json
 
-KINDS = ("announce", "result", "share", "aggregate", "graph", "report", "advice", "positions")
+KINDS = ("announce", "seat", "result", "share", "nack", "aggregate", "graph", "report", "advice", "positions")
+TARGETED = {"share": topics.share, "seat": topics.seat, "nack": topics.nack}
+"""Kinds whose key names one node: each hostile frame goes to one of the fleet's ids."""
 REPORT_KINDS = frozenset({"graph", "report", "advice", "positions"})
 """Kinds framed as signed reports ``{"f", "b", "s"}`` (nodes/net/reports.py), not protocol envelopes."""
 FAMILIES = {"random": 3, "mixed_keys": 2, "deep": 1, "bad_id": 2, "bad_sig": 3, "bad_body": 2, "mutated": 2,
@@ -219,19 +221,29 @@ class Flood:
         return self.rng.choice([*self.ids, self.base_id])
 
     def key(self, kind: str, target: str) -> str:
-        if kind in ("share", "advice"):
-            return topics.share(self.zone, target) if kind == "share" else topics.advice(self.zone, target, "launcher")
+        if kind in TARGETED:
+            return TARGETED[kind](self.zone, target)
+        if kind == "advice":
+            return topics.advice(self.zone, target, "launcher")
         return self.keys[kind]
 
     def body(self, kind: str, sender: str, target: str) -> dict[str, Any]:
         """A plausible body of ``kind``, so decoders get past their first checks."""
         r, ids, now = max(self.round_id + self.rng.randrange(-2, 4), 0), sorted(self.ids), time.time()
         if kind == "announce":
-            return {"r": r, "z": self.zone, "base": self.base_id, "mem": ids, "g": {v: [u for u in ids if u != v]
-                    for v in ids}, "dummy": None, "lo": 5.0, "hi": 140.0, "m": 100, "ar": "ring", "fb": 16,
-                    "mask": "affine", "a": 1.0, "b": 0.0, "to": 2.0, "ep": 0, "cb": 1e9}  # fmt: skip
+            return {"r": r, "z": self.zone, "base": self.base_id, "n": len(ids), "lead": ids[0],
+                    "md": self.rng.randbytes(32), "ro": self.rng.randbytes(32), "nc": len(ids), "dummy": None,
+                    "lo": 5.0, "hi": 140.0, "m": 100, "ar": "ring", "fb": 16, "mask": "affine", "a": 1.0,
+                    "b": 0.0, "to": 2.0, "ep": 0, "cb": 1e9}  # fmt: skip
+        if kind == "seat":
+            others = [u for u in ids if u != target]
+            return {"r": r, "node": target, "i": 0, "out": others[:1], "in": others[-1:],
+                    "path": [self.rng.randbytes(32)], "pl": [[1, others[0], self.rng.randbytes(32), []]] if others
+                    else [], "mem": []}  # fmt: skip
+        if kind == "nack":
+            return {"r": r, "from": sender, "to": target, "sealed": self.rng.randbytes(120)}
         if kind == "result":
-            return {"r": r, "why": "flood"} if self.rng.random() < 0.25 else {"r": r, "idx": 0, "mem": ids}
+            return {"r": r, "why": "flood"} if self.rng.random() < 0.25 else {"r": r, "idx": [0], "ad": bytes(32)}
         if kind == "share":
             return {"r": r, "from": sender, "to": target, "sealed": self.rng.randbytes(840)}
         if kind == "aggregate":
@@ -249,7 +261,7 @@ class Flood:
         """A frame of ``kind`` from ``sender``: body bytes (or an object, packed), a random signature
         (none for shares and aggregates, which are sealed, not signed)."""
         raw = body if isinstance(body, bytes) else _pack(body)
-        sig = b"" if kind in ("share", "aggregate") else self.rng.randbytes(64)
+        sig = b"" if kind in ("share", "aggregate", "seat", "nack") else self.rng.randbytes(64)
         if kind in REPORT_KINDS:
             return _pack({"f": sender, "b": raw, "s": sig})
         wire = "abort" if isinstance(body, dict) and "why" in body else kind

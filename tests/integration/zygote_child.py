@@ -31,7 +31,7 @@ def main(argv: list[str]) -> int:
         return int(argv[1])
     if mode == "stubborn":
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        grandchild = subprocess.Popen([sys.executable, "-c", "import time\nwhile True: time.sleep(60)"])
+        grandchild = subprocess.Popen([sys.executable, "-c", "import signal\nsignal.pause()"])
         lifecycle.ready("child", grandchild=grandchild.pid, **info)
         signal.pause()
         return 1
