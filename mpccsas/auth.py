@@ -18,6 +18,8 @@ not take its randomness from the caller, because a crypto nonce must never be re
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
@@ -28,10 +30,13 @@ import nacl.signing
 from . import binding, codec
 from .binding import Binding
 from .errors import AuthError, CodecError
-from .messages import Aggregate, GroupKey, Kind, Message, Nack, Seat, Share, kind_of
+from .messages import Abort, Aggregate, GroupKey, Kind, Message, Nack, Result, Seat, Share, kind_of
 
 SIGNATURE_BYTES = 64
 KEY_BYTES = 32
+MAC_BYTES = 32
+MAC_KEY_PERSON = b"mpccsas-mac-key"
+"""BLAKE2b personalisation of the MAC key derived from a pair's box key (domain separation)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -112,6 +117,7 @@ class Keyring:
     directory: KeyDirectory
     zone: str
     _boxes: dict[str, nacl.public.Box] = field(default_factory=dict)
+    _mac_keys: dict[str, bytes] = field(default_factory=dict)
 
     def _box(self, peer: str) -> nacl.public.Box:
         box = self._boxes.get(peer)
@@ -123,6 +129,29 @@ class Keyring:
 
     def forget(self, peer: str) -> None:
         self._boxes.pop(peer, None)
+        self._mac_keys.pop(peer, None)
+
+    def _mac_key(self, peer: str) -> bytes:
+        key = self._mac_keys.get(peer)
+        if key is None:
+            shared = self._box(peer).shared_key()
+            key = hashlib.blake2b(shared, digest_size=32, person=MAC_KEY_PERSON).digest()
+            self._mac_keys[peer] = key
+        return key
+
+    def mac(self, kind: Kind | str, recipient: str, body: bytes) -> bytes:
+        """Our MAC over ``body`` as a ``kind`` for ``recipient`` alone."""
+        context = binding.mac_context(str(kind), self.zone, self.identity.node_id, recipient)
+        return hashlib.blake2b(context + body, key=self._mac_key(recipient), digest_size=MAC_BYTES).digest()
+
+    def check_mac(self, sender: str, kind: Kind | str, body: bytes, tag: bytes) -> None:
+        """Check that ``sender`` MAC'd ``body`` as a ``kind`` for us. Raises AuthError."""
+        if type(tag) is not bytes or len(tag) != MAC_BYTES:
+            raise AuthError(f"{kind} from {sender!r}: missing or short MAC")
+        context = binding.mac_context(str(kind), self.zone, sender, self.identity.node_id)
+        want = hashlib.blake2b(context + body, key=self._mac_key(sender), digest_size=MAC_BYTES).digest()
+        if not hmac.compare_digest(want, tag):
+            raise AuthError(f"{kind} from {sender!r}: bad MAC")
 
     def seal(self, bound: Binding, plaintext: bytes) -> bytes:
         """Seal ``plaintext`` to ``bound.recipient``, the binding header first."""
@@ -172,19 +201,29 @@ class Keyring:
             raise AuthError(f"{kind} from {signer!r}: bad signature") from exc
 
     def pack(self, message: Message) -> bytes:
-        """Encode ``message`` in an envelope from us. Broadcasts are signed; a share carries its
-        sealed vector; an aggregate's whole body is sealed to the base station, which
-        authenticates it at a fraction of a signature's cost (it verifies N per round)."""
+        """Encode ``message`` in an envelope from us. Broadcasts are signed; a seat is MAC'd for
+        its node; a share carries its sealed vector; an aggregate's whole body is sealed to the
+        base station, which authenticates it at a fraction of a signature's cost (it verifies N
+        per round)."""
         body = codec.encode_body(message)
         me = self.identity.node_id
-        if isinstance(message, (Share, GroupKey, Nack, Seat)):
-            # sealed to its recipient, or (a seat) proved against the signed announce's roster
-            return codec.encode_envelope(kind_of(message), me, body, b"")
+        if isinstance(message, Seat):
+            return codec.encode_envelope(Kind.SEAT, me, body, self.mac(Kind.SEAT, message.node, body))
+        if isinstance(message, (Share, GroupKey, Nack)):
+            return codec.encode_envelope(kind_of(message), me, body, b"")  # sealed to its recipient
         if isinstance(message, Aggregate):
             bound = Binding("aggregate", self.zone, message.round_id, me, message.recipient, message.announce_digest)
             return codec.encode_envelope(Kind.AGGREGATE, me, self.seal(bound, body), b"")
         kind = kind_of(message)
         return codec.encode_envelope(kind, me, body, self.sign(kind, body))
+
+    def pack_for(self, message: Result | Abort, recipient: str) -> bytes:
+        """``message`` in an envelope MAC'd for ``recipient`` alone (a member's copy)."""
+        if not isinstance(message, (Result, Abort)):
+            raise TypeError(f"only a result or an abort has per-member copies, not {type(message).__name__}")
+        body = codec.encode_body(message)
+        kind = kind_of(message)
+        return codec.encode_envelope(kind, self.identity.node_id, body, self.mac(kind, recipient, body))
 
     def unpack(self, data: bytes) -> tuple[str, Message]:
         """Decode and authenticate a frame: (authenticated sender, message).
@@ -192,10 +231,11 @@ class Keyring:
         Raises CodecError or AuthError (AuthError("unknown node ...") if the sender's key is
         not in the directory).
 
-        Checks: the signer is known, the signature covers the kind, zone and body (shares are
-        checked when opened, against the round they claim), an aggregate's binding names us,
-        this zone and the round and digest its body carries, and the envelope's sender is the
-        sender the body names.
+        Checks: the signer is known, the signature (or, on a seat and on a member's copy of a
+        result or abort, the MAC for us) covers the kind, zone and body (shares are checked when
+        opened, against the round they claim), an aggregate's binding names us, this zone and the
+        round and digest its body carries, a seat is ours and its announce is its sender's, and
+        the envelope's sender is the sender the body names.
         """
         return self.open_envelope(codec.decode_envelope(data))
 
@@ -204,17 +244,24 @@ class Keyring:
         self.directory.get(env.sender)
         body = env.body
         bound: Binding | None = None
-        if env.kind in (Kind.SHARE, Kind.AGGREGATE, Kind.GROUPKEY, Kind.NACK, Kind.SEAT):
+        if env.kind in (Kind.SHARE, Kind.AGGREGATE, Kind.GROUPKEY, Kind.NACK):
             if env.signature:
                 raise CodecError(f"{env.kind.value}: unexpected signature")
             if env.kind is Kind.AGGREGATE:
                 bound, body = self.open_from("aggregate", env.sender, env.body)
+        elif env.kind is Kind.SEAT or (env.kind in (Kind.RESULT, Kind.ABORT) and len(env.signature) == MAC_BYTES):
+            self.check_mac(env.sender, env.kind, env.body, env.signature)
         else:
             self.verify(env.sender, env.kind, env.body, env.signature)
         message = codec.decode_body(env.kind, body)
         claimed = getattr(message, "sender", None)
         if claimed is not None and claimed != env.sender:
             raise AuthError(f"{env.kind.value}: envelope sender {env.sender!r} != body sender {claimed!r}")
+        if isinstance(message, Seat):
+            if message.node != self.identity.node_id:
+                raise AuthError(f"seat from {env.sender!r} is for {message.node!r}")
+            if message.announce is not None and message.announce.base != env.sender:
+                raise AuthError(f"seat from {env.sender!r} carries an announce of {message.announce.base!r}")
         if isinstance(message, Aggregate):
             if message.recipient != self.identity.node_id:
                 raise AuthError(f"aggregate from {env.sender!r} is for {message.recipient!r}")

@@ -12,6 +12,7 @@ vectors except for their total, the masked aggregate.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
@@ -195,7 +196,8 @@ class BaseStationMachine:
         plan = RoundPlan(announce, names, out, dummy)
         self._round = _Collect(plan, Phase.COLLECTING, now + p.timeout_s, now, codec.announce_digest(announce))
         output.append(announce)
-        output.extend(round_seats)
+        # Each seat carries the announce: a member takes the whole invitation from one frame.
+        output.extend(dataclasses.replace(seat, announce=announce) for seat in round_seats)
         return output
 
     def _announce(self, names: tuple[str, ...], root: bytes, dummy: str | None, epoch: int) -> Announce:

@@ -8,7 +8,10 @@ sender, recipient and the digest of the announce it answers, and the opener comp
 field with what it expects. Reflection, cross-round, cross-zone and cross-kind replays fail.
 
 Every Ed25519 signature is taken over :func:`signing_context` (kind and zone) followed by the
-body, so a signature over one kind of message never verifies as another.
+body, so a signature over one kind of message never verifies as another. A MAC (what the base
+station puts on the frames it sends one member alone) is taken over :func:`mac_context` (kind,
+zone, sender and recipient) followed by the body: its key is shared by the two ends, so the
+context names the direction, and a frame reflected back at its sender fails.
 
 Header layout (ids are ASCII from messages.ID_PATTERN, at most 64 bytes)::
 
@@ -30,6 +33,7 @@ NO_DIGEST = b"\0" * DIGEST_BYTES
 
 SEAL_KINDS = frozenset({"share", "aggregate", "advice", "groupkey", "nack"})
 SIGN_KINDS = frozenset({"announce", "result", "abort", "advice", "report", "graph", "positions"})
+MAC_KINDS = frozenset({"seat", "result", "abort"})
 
 
 @dataclass(frozen=True, slots=True)
@@ -120,6 +124,13 @@ def signing_context(kind: str, zone: str) -> bytes:
     if kind not in SIGN_KINDS:
         raise ValueError(f"not a signed kind: {kind!r}")
     return DOMAIN + b"sig\0" + _field(kind) + _field(zone)
+
+
+def mac_context(kind: str, zone: str, sender: str, recipient: str) -> bytes:
+    """The prefix every MAC covers: a MAC verifies for no other kind, zone or direction."""
+    if kind not in MAC_KINDS:
+        raise ValueError(f"not a MAC'd kind: {kind!r}")
+    return DOMAIN + b"mac\0" + _field(kind) + _field(zone) + _field(sender) + _field(recipient)
 
 
 def digest(data: bytes) -> bytes:

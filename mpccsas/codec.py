@@ -100,7 +100,7 @@ BODY_KEYS: dict[Kind, frozenset[str]] = {
         {"r", "z", "base", "n", "lead", "md", "ro", "nc", "dummy", "lo", "hi", "m", "ar", "fb", "mask"}
         | {"a", "b", "to", "ep", "cb"}
     ),
-    Kind.SEAT: frozenset({"r", "node", "i", "out", "in", "path", "pl", "mem"}),
+    Kind.SEAT: frozenset({"r", "node", "i", "out", "in", "path", "pl", "mem", "an"}),
     Kind.SHARE: frozenset({"r", "from", "to", "sealed"}),
     Kind.GROUPKEY: frozenset({"r", "from", "to", "sealed"}),
     Kind.NACK: frozenset({"r", "from", "to", "sealed"}),
@@ -247,19 +247,41 @@ def decode_vector(data: bytes) -> Vector:
 # ---------------------------------------------------------------- bodies
 
 
+def _announce_obj(a: Announce) -> dict[str, Any]:
+    return {
+        "r": a.round_id, "z": a.zone, "base": a.base, "n": a.n_members,
+        "lead": a.leader, "md": a.members_digest, "ro": a.roster,
+        "nc": a.n_contributors, "dummy": a.dummy,
+        "lo": float(a.grid_lo_kmh), "hi": float(a.grid_hi_kmh),
+        "m": a.grid_m, "ar": a.arithmetic.value, "fb": a.frac_bits,
+        "mask": a.mask.value, "a": float(a.affine_a), "b": float(a.affine_b),
+        "to": float(a.timeout_s), "ep": a.epoch, "cb": float(a.cost_bound),
+    }  # fmt: skip
+
+
+def _announce_from(m: dict[str, Any], what: str) -> Announce:
+    dummy = m["dummy"]
+    if dummy is not None and type(dummy) is not str:
+        raise CodecError(f"{what}.dummy: expected str or nil")
+    return _build(  # type: ignore[no-any-return]
+        Announce, what, round_id=_typed(m, "r", int, what), zone=_typed(m, "z", str, what),
+        base=_typed(m, "base", str, what), n_members=_typed(m, "n", int, what), leader=_typed(m, "lead", str, what),
+        members_digest=_digest_field(m, what, "md"), roster=_digest_field(m, what, "ro"),
+        n_contributors=_typed(m, "nc", int, what), dummy=dummy,
+        grid_lo_kmh=_typed(m, "lo", float, what), grid_hi_kmh=_typed(m, "hi", float, what),
+        grid_m=_typed(m, "m", int, what), arithmetic=_enum(Arithmetic, _typed(m, "ar", str, what), what),
+        frac_bits=_typed(m, "fb", int, what), mask=_enum(MaskMode, _typed(m, "mask", str, what), what),
+        affine_a=_typed(m, "a", float, what), affine_b=_typed(m, "b", float, what),
+        timeout_s=_typed(m, "to", float, what), epoch=_typed(m, "ep", int, what),
+        cost_bound=_typed(m, "cb", float, what),
+    )  # fmt: skip
+
+
 def encode_body(message: Message) -> bytes:
     """The body bytes of ``message`` (what a signature covers)."""
     obj: dict[str, Any]
     if isinstance(message, Announce):
-        obj = {
-            "r": message.round_id, "z": message.zone, "base": message.base, "n": message.n_members,
-            "lead": message.leader, "md": message.members_digest, "ro": message.roster,
-            "nc": message.n_contributors, "dummy": message.dummy,
-            "lo": float(message.grid_lo_kmh), "hi": float(message.grid_hi_kmh),
-            "m": message.grid_m, "ar": message.arithmetic.value, "fb": message.frac_bits,
-            "mask": message.mask.value, "a": float(message.affine_a), "b": float(message.affine_b),
-            "to": float(message.timeout_s), "ep": message.epoch, "cb": float(message.cost_bound),
-        }  # fmt: skip
+        obj = _announce_obj(message)
     elif isinstance(message, (Share, GroupKey, Nack)):
         obj = {"r": message.round_id, "from": message.sender, "to": message.recipient, "sealed": message.sealed}
     elif isinstance(message, Aggregate):
@@ -268,7 +290,8 @@ def encode_body(message: Message) -> bytes:
     elif isinstance(message, Seat):
         obj = {"r": message.round_id, "node": message.node, "i": message.index, "out": list(message.out),
                "in": list(message.ins), "path": list(message.path), "mem": list(message.members),
-               "pl": [[p.index, p.node, p.detail, list(p.path)] for p in message.places]}  # fmt: skip
+               "pl": [[p.index, p.node, p.detail, list(p.path)] for p in message.places],
+               "an": None if message.announce is None else _announce_obj(message.announce)}  # fmt: skip
     elif isinstance(message, Result):
         obj = {"r": message.round_id, "idx": list(message.wire_indices), "ad": message.announce_digest}
     elif isinstance(message, Abort):
@@ -295,27 +318,18 @@ def decode_body(kind: Kind, body: bytes) -> Message:
     m = _map(unpack_limited(body, what, BODY_LIMITS), BODY_KEYS[kind], what)
     r = _typed(m, "r", int, what)
     if kind is Kind.ANNOUNCE:
-        dummy = m["dummy"]
-        if dummy is not None and type(dummy) is not str:
-            raise CodecError(f"{what}.dummy: expected str or nil")
-        return _build(  # type: ignore[no-any-return]
-            Announce, what, round_id=r, zone=_typed(m, "z", str, what), base=_typed(m, "base", str, what),
-            n_members=_typed(m, "n", int, what), leader=_typed(m, "lead", str, what),
-            members_digest=_digest_field(m, what, "md"), roster=_digest_field(m, what, "ro"),
-            n_contributors=_typed(m, "nc", int, what), dummy=dummy,
-            grid_lo_kmh=_typed(m, "lo", float, what), grid_hi_kmh=_typed(m, "hi", float, what),
-            grid_m=_typed(m, "m", int, what), arithmetic=_enum(Arithmetic, _typed(m, "ar", str, what), what),
-            frac_bits=_typed(m, "fb", int, what), mask=_enum(MaskMode, _typed(m, "mask", str, what), what),
-            affine_a=_typed(m, "a", float, what), affine_b=_typed(m, "b", float, what),
-            timeout_s=_typed(m, "to", float, what), epoch=_typed(m, "ep", int, what),
-            cost_bound=_typed(m, "cb", float, what),
-        )  # fmt: skip
+        return _announce_from(m, what)
     if kind is Kind.SEAT:
         places = tuple(_place(p, f"{what}.pl") for p in _typed(m, "pl", list, what))
+        an = m["an"]
+        announce = (
+            None if an is None else _announce_from(_map(an, BODY_KEYS[Kind.ANNOUNCE], f"{what}.an"), f"{what}.an")
+        )
         return _build(  # type: ignore[no-any-return]
             Seat, what, round_id=r, node=_typed(m, "node", str, what), index=_typed(m, "i", int, what),
             out=_str_list(m, "out", what), ins=_str_list(m, "in", what), path=_digests(m["path"], f"{what}.path"),
             places=places, members=_str_list(m, "mem", what),
+            announce=announce,
         )  # fmt: skip
     if kind in _SEALED_TYPES:
         return _build(  # type: ignore[no-any-return]

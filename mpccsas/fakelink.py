@@ -1,6 +1,6 @@
 """An in-memory link that runs whole rounds between role machines, through real bytes.
 
-Every message is packed (codec + signature or sealing) by its sender's keyring and unpacked by
+Every message is packed (codec + signature, MAC or sealing) by its sender's keyring and unpacked by
 the receiver's, exactly as over zenoh, so the unit tests and the paper experiment exercise the
 full stack without a network. Delivery order can be shuffled by an injected Generator to show
 that arrival order does not matter, and the vehicle-to-vehicle hop (shares, group keys, nacks)
@@ -74,13 +74,25 @@ class FakeLink:
         self._loss = loss
         self._loss_rng = loss_rng
         self._queue: deque[tuple[str, bytes]] = deque()
+        self._seated: dict[int, list[str]] = {}
+        """Round -> the nodes sent a seat: who gets a copy of its result or abort."""
 
     def _post(self, sender: str, message: Message, outcome: RoundOutcome) -> None:
-        data = self.keyrings[sender].pack(message)
         kind = kind_of(message).value
-        if isinstance(message, (Announce, Result, Abort)):
-            targets = list(self.participants)
-        elif isinstance(message, (Share, GroupKey, Nack)):
+        if isinstance(message, Announce):
+            return  # the members take it from their seats; the broadcast is for observers
+        if isinstance(message, (Result, Abort)):
+            # Each seated node gets its own MAC'd copy, as over the network.
+            for t in self._seated.get(message.round_id, ()):
+                data = self.keyrings[sender].pack_for(message, t)
+                outcome.bytes_by_kind[kind] += len(data)
+                outcome.messages_by_kind[kind] += 1
+                self._queue.append((t, data))
+            return
+        data = self.keyrings[sender].pack(message)
+        if isinstance(message, Seat):
+            self._seated.setdefault(message.round_id, []).append(message.node)
+        if isinstance(message, (Share, GroupKey, Nack)):
             targets = [message.recipient]
         elif isinstance(message, Seat):
             targets = [message.node]

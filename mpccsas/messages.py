@@ -231,7 +231,11 @@ class Seat:
     """One contributor's part of a round, from the base station to it alone: its roster index,
     out- and in-neighbours, the path proving them against the announce's roster root, and the
     places of its out-neighbours and of the leader (so it can check them against the zone's
-    topology). The leader's seat also lists every member (it seals them the group key)."""
+    topology). The leader's seat also lists every member (it seals them the group key).
+
+    ``announce`` is the round's announce itself, carried in the seat so that a member gets the
+    base station's whole invitation in one frame, authenticated by one MAC (auth.py) instead of
+    a broadcast whose signature every member would verify."""
 
     round_id: int
     node: str
@@ -241,10 +245,13 @@ class Seat:
     path: tuple[bytes, ...]
     places: tuple[Place, ...]
     members: tuple[str, ...] = ()
+    announce: Announce | None = None
 
     def __post_init__(self) -> None:
         _check_round(self.round_id)
         _check_id("node", self.node)
+        if self.announce is not None and self.announce.round_id != self.round_id:
+            raise ValueError("a seat carries the announce of its own round")
         if isinstance(self.index, bool) or not isinstance(self.index, int) or not 0 <= self.index <= MAX_MEMBERS:
             raise ValueError("a roster index is in 0..MAX_MEMBERS")
         for group in (self.out, self.ins, self.members):

@@ -205,6 +205,15 @@ class ParticipantMachine:
         rid = message.round_id
         if isinstance(message, Announce):
             return self._on_announce(message, now)
+        if isinstance(message, Seat) and message.announce is not None:
+            current = self._round
+            if current is None or rid >= current.announce.round_id:
+                # The seat brings its round's announce (a repeat of the current one is a no-op).
+                return [*self._on_announce(message.announce, now), *self._handle(message, now, sender)]
+        return self._handle(message, now, sender)
+
+    def _handle(self, message: Message, now: float, sender: str | None) -> list[Output]:
+        rid = message.round_id
         if isinstance(message, Seat) and (self._round is None or rid > self._round.announce.round_id):
             if rid <= self._last_round_id:
                 raise self._error("stale seat", message, sender)

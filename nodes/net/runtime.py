@@ -428,6 +428,12 @@ class NodeRuntime:
     def publish_report(self, key: str, kind: str, body: dict[str, Any]) -> None:
         self.publish(key, reports.pack(self.keys.identity, kind, self.zone, body))
 
+    def send_to(self, message: Result | Abort, node: str) -> int:
+        """A member's own MAC'd copy of a round's outcome, on its seat key; bytes put."""
+        data = self.keyring.pack_for(message, node)
+        self.publish(topics.seat(self.zone, node), data)
+        return len(data)
+
     def send(self, message: Message) -> int:
         """Route a core message to its topic; returns the bytes put on the wire."""
         data = self.keyring.pack(message)

@@ -113,8 +113,8 @@ class ParticipantNode:
         self.per_from: dict[str, float] = {}
         """The emulated radio's packet error rate from each sender to us (the bridge's graph)."""
         self._loss_rng = random.Random(os.urandom(16))  # an emulated radio, not a secret
-        self._held: tuple[Announce, str, float, float] | None = None
-        """An announce waiting for the bridge graph of its epoch: (announce, sender, t_wall, until)."""
+        self._held: tuple[Seat, str, float, float] | None = None
+        """A seat waiting for the bridge graph of its announce's epoch: (seat, sender, t_wall, until)."""
         self._keys_held: tuple[Seat, str, float, float, list[str]] | None = None
         """Our seat, while the certificates of the peers it names are fetched: (seat, sender,
         t_wall, until, peers)."""
@@ -148,26 +148,30 @@ class ParticipantNode:
             self.rt.count("role", f"{type(message).__name__} from {sender}, a {self.rt.roles.get(sender)} node")
             return
         if isinstance(message, Seat) and sender == self.base_id and message.node == self.me:
-            # Keys of everyone we exchange shares with, before the machine needs them (ids our
-            # seat names: worth a wait; a stranger's frames never are). The places are our
-            # out-neighbours and the leader (its group key); the leader's seat lists them all.
-            peers = [*message.ins, *message.out, *(p.node for p in message.places), *message.members]
-            if self.rt.ensure_keys(peers, timeout=0.0):  # fetches started; the loop goes on
-                until = time.monotonic() + min(KEY_WAIT_S, self._timeout_s / 2)
-                self._keys_held = (message, sender, item.t_wall, until, list(dict.fromkeys(peers)))
-                return
-            self._keys_held = None  # a newer seat replaces one still waiting
-            self.feed(message, sender, item.t_wall)
+            self._on_seat(message, sender, item.t_wall)
             return
-        if isinstance(message, Announce) and sender == self.base_id:
-            self._timeout_s = message.timeout_s
-            if self.radio is not None and not self.radio.knows(message.epoch):
-                # The bridge's graph of this epoch and the announce travel separately: wait a
+        self.feed(message, sender, item.t_wall)
+
+    def _on_seat(self, seat: Seat, sender: str, t_wall: float) -> None:
+        a = seat.announce
+        if a is not None:
+            self._timeout_s = a.timeout_s
+            if self.radio is not None and not self.radio.knows(a.epoch):
+                # The bridge's graph of this epoch and the seat travel separately: wait a
                 # little for the graph (without it the policy refuses the round).
-                self._held = (message, sender, item.t_wall, time.monotonic() + GRAPH_WAIT_S)
+                self._held = (seat, sender, t_wall, time.monotonic() + GRAPH_WAIT_S)
                 self.rt.query(topics.graph(self.rt.zone), "graph", "graph")  # a late joiner missed it
                 return
-        self.feed(message, sender, item.t_wall)
+        # Keys of everyone we exchange shares with, before the machine needs them (ids our
+        # seat names: worth a wait; a stranger's frames never are). The places are our
+        # out-neighbours and the leader (its group key); the leader's seat lists them all.
+        peers = [*seat.ins, *seat.out, *(p.node for p in seat.places), *seat.members]
+        if self.rt.ensure_keys(peers, timeout=0.0):  # fetches started; the loop goes on
+            until = time.monotonic() + min(KEY_WAIT_S, self._timeout_s / 2)
+            self._keys_held = (seat, sender, t_wall, until, list(dict.fromkeys(peers)))
+            return
+        self._keys_held = None  # a newer seat replaces one still waiting
+        self.feed(seat, sender, t_wall)
 
     def _on_admitted(self, _node_id: str, _role: str) -> None:
         self._check_keys(time.monotonic())
@@ -203,9 +207,9 @@ class ParticipantNode:
             if self.me in (targets := body["out"].get(v, []))
         }  # fmt: skip
         held = self._held
-        if held is not None and self.radio.knows(held[0].epoch):
+        if held is not None and held[0].announce is not None and self.radio.knows(held[0].announce.epoch):
             self._held = None
-            self.feed(held[0], held[1], held[2])
+            self._on_seat(held[0], held[1], held[2])
 
     def feed(self, message: Message, sender: str, t_wall: float) -> None:
         try:
@@ -289,7 +293,8 @@ def serve(args: argparse.Namespace, role: str, make_machine: MachineFactory, rad
             if args.transcript is not None:
                 node.transcript = Transcript(args.transcript)
                 node.machine.transcript = True
-            rt.subscribe(topics.base_broadcasts(args.zone), "base", kind="announce")
+            # No broadcast subscription: the base station's frames for us (our seat, which
+            # carries the announce, and our copy of the outcome) come MAC'd on our seat key.
             rt.subscribe(topics.share(args.zone, node.me), "share")
             rt.subscribe(topics.groupkey(args.zone, node.me), "groupkey")
             rt.subscribe(topics.nack(args.zone, node.me), "nack")

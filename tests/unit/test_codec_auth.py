@@ -53,6 +53,7 @@ SAMPLES: list[Message] = [
     Result(3, (4,), AD),
     Abort(3, "member left"),
     Seat(3, "a", 0, ("b",), ("b",), (bytes(32),), (Place(1, "b", bytes(32), (bytes(32),)),), ("a", "b")),
+    Seat(3, "a", 0, ("b",), ("b",), (bytes(32),), (), (), announce()),
 ]
 
 
@@ -198,6 +199,62 @@ def test_signatures_and_sealing() -> None:
     stranger = Keyring(Identity.generate("zed"), KeyDirectory(), "z")
     with pytest.raises(AuthError, match="unknown"):
         k["base"].unpack(stranger.pack(dataclasses.replace(SAMPLES[5])))
+
+
+SEAT = dataclasses.replace(SAMPLES[7], announce=announce())
+
+
+def test_a_seat_is_macd_for_its_node_alone() -> None:
+    k = _keyrings()
+    frame = k["base"].pack(SEAT)
+    assert k["a"].unpack(frame) == ("base", SEAT)
+    env = codec.decode_envelope(frame)
+    flipped = codec.encode_envelope(env.kind, env.sender, env.body[:-1] + bytes([env.body[-1] ^ 1]), env.signature)
+    with pytest.raises(AuthError, match="bad MAC"):
+        k["a"].unpack(flipped)
+    with pytest.raises(AuthError, match="bad MAC"):
+        k["b"].unpack(frame)  # a's seat delivered to b: b's key with the base is another
+    with pytest.raises(AuthError, match="MAC"):
+        k["a"].unpack(codec.encode_envelope(Kind.SEAT, "base", env.body, b""))  # unauthenticated
+    with pytest.raises(AuthError, match="MAC"):
+        k["a"].unpack(codec.encode_envelope(Kind.SEAT, "base", env.body, k["base"].sign(Kind.ANNOUNCE, env.body)))
+    # b, who shares a key with the base too, cannot pose as the base to a
+    with pytest.raises(AuthError, match="bad MAC"):
+        k["a"].unpack(codec.encode_envelope(Kind.SEAT, "base", env.body, k["b"].mac(Kind.SEAT, "a", env.body)))
+    # reflection: the MAC key is the same both ways, the direction in the context is not
+    mine = k["a"].mac(Kind.SEAT, "base", env.body)
+    with pytest.raises(AuthError, match="bad MAC"):
+        k["a"].unpack(codec.encode_envelope(Kind.SEAT, "base", env.body, mine))
+    with pytest.raises(AuthError, match="bad MAC"):
+        Keyring(k["a"].identity, k["a"].directory, "y").unpack(frame)  # another zone
+
+
+def test_a_seat_for_another_node_or_with_another_base_announce_is_refused() -> None:
+    k = _keyrings()
+    for_b = dataclasses.replace(SEAT, node="b", out=("a",), ins=("a",))
+    body = codec.encode_body(for_b)
+    with pytest.raises(AuthError, match="is for 'b'"):
+        k["a"].unpack(codec.encode_envelope(Kind.SEAT, "base", body, k["base"].mac(Kind.SEAT, "a", body)))
+    foreign = dataclasses.replace(SEAT, announce=announce(base="b"))
+    with pytest.raises(AuthError, match="announce of 'b'"):
+        k["a"].unpack(k["base"].pack(foreign))
+
+
+@pytest.mark.parametrize("outcome", [SAMPLES[4], SAMPLES[5]], ids=["result", "abort"])
+def test_a_members_copy_of_the_outcome_is_macd_and_the_broadcast_stays_signed(outcome: Message) -> None:
+    k = _keyrings()
+    assert k["a"].unpack(k["base"].pack_for(outcome, "a")) == ("base", outcome)  # type: ignore[arg-type]
+    assert k["a"].unpack(k["base"].pack(outcome)) == ("base", outcome)  # the signed broadcast
+    with pytest.raises(AuthError, match="bad MAC"):
+        k["b"].unpack(k["base"].pack_for(outcome, "a"))  # type: ignore[arg-type]
+    env = codec.decode_envelope(k["base"].pack_for(outcome, "a"))  # type: ignore[arg-type]
+    as_other = Kind.ABORT if env.kind is Kind.RESULT else Kind.RESULT
+    with pytest.raises((AuthError, CodecError)):
+        k["a"].unpack(codec.encode_envelope(as_other, "base", env.body, env.signature))
+    with pytest.raises(AuthError, match="bad MAC"):
+        k["a"].unpack(codec.encode_envelope(env.kind, "base", env.body, k["b"].mac(env.kind, "a", env.body)))
+    with pytest.raises(TypeError):
+        k["base"].pack_for(SEAT, "a")  # type: ignore[arg-type]
 
 
 def _share(round_id: int = 7, sender: str = "a", recipient: str = "b", zone: str = "z") -> Binding:

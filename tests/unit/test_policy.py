@@ -53,7 +53,8 @@ def shares_sent(parts, announce: Announce, seats: dict[str, Seat]) -> dict[str, 
     it sends."""
     out = {}
     for v in IDS:
-        outputs = [*parts[v].handle(announce, 0.0, "base"), *parts[v].handle(seats[v], 0.0, "base")]
+        # the announce travels in the seat (the base station's one frame for the member)
+        outputs = parts[v].handle(dataclasses.replace(seats[v], announce=announce), 0.0, "base")
         refused = [o for o in outputs if isinstance(o, Refused)]
         out[v] = refused[0].reason if refused else [o for o in outputs if isinstance(o, Share)]
     return out

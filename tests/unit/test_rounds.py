@@ -621,13 +621,32 @@ def test_a_seat_proves_itself_against_the_announce_or_is_refused() -> None:
 
 
 def test_an_early_seat_waits_for_its_announce_and_a_forged_one_cannot_take_its_slot() -> None:
+    """A seat that does not carry its announce (the machine also takes the broadcast one)."""
     _, parts, ids, a, seats = _seated()
     me = ids[0]
-    forged = dataclasses.replace(seats[me], out=(ids[2],))
+    bare = dataclasses.replace(seats[me], announce=None)
+    forged = dataclasses.replace(bare, out=(ids[2],))
     assert parts[me].handle(forged, 0.0, "base") == []  # before the announce: kept, unchecked
-    assert parts[me].handle(seats[me], 0.0, "base") == []
+    assert parts[me].handle(bare, 0.0, "base") == []
     out = parts[me].handle(a, 0.0, "base")  # the one that proves itself is taken
     assert [m.recipient for m in out if isinstance(m, Share)] == list(seats[me].out)
+
+
+def test_a_seat_brings_its_announce_and_one_that_conflicts_with_it_is_refused() -> None:
+    _, parts, ids, a, seats = _seated()
+    me = ids[0]
+    out = parts[me].handle(seats[me], 0.0, "base")  # no broadcast announce needed
+    assert [m.recipient for m in out if isinstance(m, Share)] == list(seats[me].out)
+    assert parts[me].handle(seats[me], 0.0, "base") == []  # a repeat is harmless
+    other = ids[1]
+    parts[other].handle(a, 0.0, "base")
+    rival = dataclasses.replace(a, epoch=a.epoch + 1)  # another announce for the same round
+    with pytest.raises(RemoteProtocolError, match="conflicting announce"):
+        parts[other].handle(dataclasses.replace(seats[other], announce=rival), 0.0, "base")
+    forged_roster = dataclasses.replace(a, roster=bytes(32))
+    fresh = _seated()[1][ids[2]]
+    with pytest.raises(RemoteProtocolError, match=r"roster|path|prove"):
+        fresh.handle(dataclasses.replace(seats[ids[2]], announce=forged_roster), 0.0, "base")
 
 
 def test_the_leader_is_proved_at_the_head_of_the_roster() -> None:
