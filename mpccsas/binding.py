@@ -21,6 +21,7 @@ Header layout (ids are ASCII from messages.ID_PATTERN, at most 64 bytes)::
 
 from __future__ import annotations
 
+import functools
 import hashlib
 from dataclasses import dataclass
 
@@ -65,7 +66,9 @@ class Binding:
         )
 
 
+@functools.lru_cache(maxsize=4096)
 def _field(text: str) -> bytes:
+    # Memoised: every sealed frame and every MAC names the same few kinds, zones and ids.
     raw = text.encode("ascii")
     if not 0 < len(raw) < 256:
         raise ValueError("binding fields are 1..255 ASCII bytes")

@@ -155,7 +155,7 @@ def unpack_limited(data: bytes, what: str, limits: Limits) -> Any:
 def _map(obj: Any, keys: frozenset[str], what: str) -> dict[str, Any]:
     if type(obj) is not dict:
         raise CodecError(f"{what}: expected a map, got {type(obj).__name__}")
-    if len(obj) != len(keys) or any(type(k) is not str or k not in keys for k in obj):
+    if obj.keys() != keys:  # one set comparison in C (a non-str key never equals ours)
         # Never sort or print the peer's keys: they may mix types or be huge.
         missing = sorted(k for k in keys if k not in obj)
         raise CodecError(f"{what}: wrong keys ({len(obj)} given, missing {missing})")
@@ -171,7 +171,7 @@ def _typed(obj: dict[str, Any], key: str, typ: type, what: str) -> Any:
 
 def _str_list(obj: dict[str, Any], key: str, what: str) -> tuple[str, ...]:
     value = _typed(obj, key, list, what)
-    if any(type(x) is not str or not valid_id(x) for x in value):
+    if not all(map(valid_id, value)):  # valid_id refuses anything but a str id
         raise CodecError(f"{what}.{key}: expected a list of node ids")
     return tuple(value)
 

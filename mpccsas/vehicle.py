@@ -21,6 +21,7 @@ versions of a share.
 
 from __future__ import annotations
 
+import functools
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -117,6 +118,14 @@ def seat_problem(a: Announce, seat: Seat, me: str) -> str | None:
     if a.dummy is not None and me == a.dummy and seat.index != a.n_contributors - 1:
         return "the dummy sits last in the roster"
     return None
+
+
+@functools.lru_cache(maxsize=16)
+def grid_speeds(lo_kmh: float, hi_kmh: float, m: int) -> F64:
+    """A round's grid, read-only and shared: the same few grids come round after round."""
+    speeds = np.linspace(lo_kmh, hi_kmh, m)
+    speeds.flags.writeable = False
+    return speeds
 
 
 def mask_bound(announce: Announce) -> float:
@@ -596,7 +605,7 @@ class VehicleMachine(ParticipantMachine):
 
     def _start(self, r: _Round) -> list[Output]:
         a = r.announce
-        speeds = np.linspace(a.grid_lo_kmh, a.grid_hi_kmh, a.grid_m)
+        speeds = grid_speeds(a.grid_lo_kmh, a.grid_hi_kmh, a.grid_m)
         values = np.asarray(self._cost(speeds), dtype=np.float64)
         if values.shape != speeds.shape or not np.all(np.isfinite(values)):
             raise LocalProtocolError("cost model returned a malformed vector", round_id=a.round_id,
@@ -664,7 +673,7 @@ class VehicleMachine(ParticipantMachine):
         a = r.announce
         # The highest speed among the tied minima: the oracle's rule (optimum.argmin_highest).
         index = max(r.mask.grid_index(i) for i in res.wire_indices)
-        speed = float(np.linspace(a.grid_lo_kmh, a.grid_hi_kmh, a.grid_m)[index])
+        speed = float(grid_speeds(a.grid_lo_kmh, a.grid_hi_kmh, a.grid_m)[index])
         if self._policy is not None and not self._policy.advice_allowed(speed):
             return [Refused(a.round_id, "advice_band")]
         return [Advice(a.round_id, speed, index)]

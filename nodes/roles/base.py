@@ -329,7 +329,8 @@ class BaseNode:
                     # The members take the outcome from their own MAC'd copy (no signature to
                     # verify); the signed broadcast is for observers.
                     for node in self._seated.get(o.round_id, ()):
-                        self.timing.control_bytes += self.rt.send_to(o, node)
+                        if self.rt.knows(node):  # not one that left (its key is forgotten)
+                            self.timing.control_bytes += self.rt.send_to(o, node)
 
     def _report(
         self,
