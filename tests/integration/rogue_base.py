@@ -77,7 +77,9 @@ def main(argv: list[str] | None = None) -> int:
             members.add(tokens.get(timeout=max(deadline - time.monotonic(), 0.01)))
         ids = sorted(members)
         lifecycle.ready("rogue-base", members=ids)
-        ring = Keyring(keys.identity, _directory_with_self(keys), z)
+        # The base station knows every member's public key (from its certificate): it MACs
+        # each seat for its member.
+        ring = Keyring(keys.identity, _directory(keys, args.key.parent, ids), z)
         machine = BaseStationMachine("base", zone.round, dummy_id="dummy", first_round=time.time_ns() // 1_000_000)
 
         def announce(names: list[str], graph: Digraph) -> Round:
@@ -86,8 +88,10 @@ def main(argv: list[str] | None = None) -> int:
             return a, [m for m in out if isinstance(m, Seat)]
 
         def cheat(r: Round, **changes: Any) -> Round:
-            """The same roster (so the seats still prove themselves), other terms."""
-            return dataclasses.replace(r[0], **changes), r[1]
+            """The same roster (so the seats still prove themselves), other terms, in the
+            broadcast and in every seat (which carries the announce its member takes)."""
+            a = dataclasses.replace(r[0], **changes)
+            return a, [dataclasses.replace(seat, announce=a) for seat in r[1]]
 
         honest_graph = build_graph(ids, zone.graph, machine.next_round_id, None)
         attacks: list[tuple[str, Round]] = []
@@ -132,11 +136,13 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _directory_with_self(keys: keyfiles.NodeKeys) -> Any:
+def _directory(keys: keyfiles.NodeKeys, folder: Path, ids: list[str]) -> Any:
     from mpccsas.auth import KeyDirectory
 
     directory = KeyDirectory()
     directory.add(keys.identity.node_id, keys.identity.public_key)
+    for vid in [*ids, "dummy"]:  # the dummy is seated where a member needs an out-neighbour
+        directory.add(vid, keyfiles.load(folder / f"{vid}.key").identity.public_key)
     return directory
 
 
