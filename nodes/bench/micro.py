@@ -257,9 +257,9 @@ def time_op(fn: Callable[[], object], *, batch_s: float = 0.02, repeats: int = 5
 
 
 def _handle_announce_us(n: int, repeats: int) -> dict[str, float]:
-    """VehicleMachine.handle(announce) and handle(its seat) for the first vehicle: check the
-    seat, evaluate, mask, encode, split and seal its share. Each call gets a fresh round id (a
-    repeat of the same announce is a no-op)."""
+    """VehicleMachine.handle(its seat, which carries the announce) for the first vehicle: take
+    the announce, check the seat, evaluate, mask, encode, split and seal its share. Each call
+    gets a fresh round id (a repeat of the same seat is a no-op)."""
     fleet = paper_vehicles(n)
     ids = [v for v, _ in fleet]
     me, model = fleet[0]
@@ -270,13 +270,11 @@ def _handle_announce_us(n: int, repeats: int) -> dict[str, float]:
     keyrings = _keyrings(ids)
     machine = VehicleMachine(me, BASE_ID, model, keyrings[me], numpy_source(np.random.default_rng(SEED)))
     per_batch = 200
-    pending = iter([(dataclasses.replace(announce, round_id=r), dataclasses.replace(seat, round_id=r))
+    pending = iter([dataclasses.replace(seat, round_id=r, announce=dataclasses.replace(announce, round_id=r))
                     for r in range(1, per_batch * repeats + 2)])  # fmt: skip
 
     def call() -> None:
-        a, s = next(pending)
-        machine.handle(a, 0.0, BASE_ID)
-        machine.handle(s, 0.0, BASE_ID)
+        machine.handle(next(pending), 0.0, BASE_ID)
 
     call()  # the first pays the X25519 precomputation
     per_call = []
@@ -310,10 +308,11 @@ def crypto_codec(m: int = 100, announce_ns: Sequence[int] = (6, 120), repeats: i
     aggregate body; ``encode_*``/``decode_*`` (msgpack codec only) and ``pack_*``/``unpack_*``
     (codec plus signature, as a node sends and receives) of a share, an aggregate, and an
     announce and a result per fleet size; ``vehicle_handle_announce_n<N>`` (in-process, see
-    :func:`_handle_announce_us`). ``vehicle_round_cpu_us`` adds up, per N, one ring member's part
-    of a round (``us`` from the medians, ``us_min`` from the best batches): unpack the announce,
-    handle it, pack its share, unpack and unseal one share, pack its aggregate, unpack the
-    result. What a round takes beyond that is the network, the base station and scheduling.
+    :func:`_handle_announce_us`); ``unpack_seat_n<N>`` and ``unpack_result_copy_n<N>`` (a member's
+    MAC'd frames). ``vehicle_round_cpu_us`` adds up, per N, one ring member's part of a round
+    (``us`` from the medians, ``us_min`` from the best batches): unpack its seat, handle it, pack
+    its share, unpack and unseal one share, pack its aggregate, unpack its copy of the result.
+    What a round takes beyond that is the network, the base station and scheduling.
     """
     rng = np.random.default_rng(SEED)
     sender, recipient = "R004-1", "R005-1"
@@ -341,6 +340,7 @@ def crypto_codec(m: int = 100, announce_ns: Sequence[int] = (6, 120), repeats: i
         ops |= _codec_ops(f"announce_n{n}", announce, rings[BASE_ID], rings[fleet[0][0]], repeats)
         result = Result(announce.round_id, (0,), codec.announce_digest(announce))
         ops |= _codec_ops(f"result_n{n}", result, rings[BASE_ID], rings[fleet[0][0]], repeats)
+        ops |= _member_frames(n, [v for v, _ in fleet], result, rings, repeats)
         ops[f"vehicle_handle_announce_n{n}"] = _handle_announce_us(n, repeats)
     paths = {n: _vehicle_path(n) for n in announce_ns}
     return {
@@ -353,10 +353,26 @@ def crypto_codec(m: int = 100, announce_ns: Sequence[int] = (6, 120), repeats: i
     }
 
 
+def _member_frames(
+    n: int, ids: list[str], result: Result, rings: dict[str, Keyring], repeats: int
+) -> dict[str, dict[str, float]]:
+    """What a member unpacks from its own key: its seat (announce inside, MAC'd) and its copy of
+    the result (MAC'd), where it used to verify the signed broadcasts (observers still do)."""
+    me = ids[0]
+    out = BaseStationMachine(BASE_ID, _params()).start_round(ids, Digraph.ring(ids), 0.0)
+    seat_frame = rings[BASE_ID].pack(next(o for o in out if isinstance(o, Seat) and o.node == me))
+    copy = rings[BASE_ID].pack_for(result, me)
+    return {
+        f"unpack_seat_n{n}": time_op(lambda: rings[me].unpack(seat_frame), repeats=repeats),
+        f"unpack_result_copy_n{n}": time_op(lambda: rings[me].unpack(copy), repeats=repeats),
+    }
+
+
 def _vehicle_path(n: int) -> list[str]:
-    """The operations one ring member performs in a round of N (see :func:`crypto_codec`)."""
-    return [f"unpack_announce_n{n}", f"vehicle_handle_announce_n{n}", "pack_share", "unpack_share",
-            "unseal", "decode_vector", "pack_aggregate", f"unpack_result_n{n}"]  # fmt: skip
+    """The operations one ring member performs in a round of N (see :func:`crypto_codec`): its
+    seat and its copy of the result come MAC'd on its own key (no broadcast to verify)."""
+    return [f"unpack_seat_n{n}", f"vehicle_handle_announce_n{n}", "pack_share", "unpack_share",
+            "unseal", "decode_vector", "pack_aggregate", f"unpack_result_copy_n{n}"]  # fmt: skip
 
 
 def scale(

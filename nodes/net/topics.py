@@ -1,8 +1,10 @@
 """Key expressions: every topic the nodes use, in one place.
 
-    mpccsas/<zone>/base/announce       base -> all       Announce (signed)
-    mpccsas/<zone>/base/result         base -> all       Result | Abort (signed)
-    mpccsas/<zone>/seat/<node>         base -> one       Seat: its neighbours, proved against the roster
+    mpccsas/<zone>/base/announce       base -> observers Announce (signed)
+    mpccsas/<zone>/base/result         base -> observers Result | Abort (signed)
+    mpccsas/<zone>/seat/<node>         base -> one       Seat (with the announce; its neighbours, proved
+                                                         against the roster), then the node's copy of
+                                                         the Result | Abort; MAC'd for the node
     mpccsas/<zone>/share/<recipient>   vehicle -> one    Share (vector sealed to the recipient)
     mpccsas/<zone>/gkey/<recipient>    leader -> member  GroupKey (the round's group key, sealed)
     mpccsas/<zone>/nack/<recipient>    member -> peer    Nack: resend the share/key I still wait for
@@ -15,8 +17,9 @@
     mpccsas/<zone>/graph               bridge -> base: V2V graph snapshot of the zone, with an epoch
     mpccsas/<zone>/positions           bridge -> launcher: positions and participating cars
 
-Everything the base station broadcasts sits under ``base/``, so a vehicle takes it through one
-subscription (zenoh keeps a publisher's order only within one subscriber).
+Everything the base station sends one member comes on that member's ``seat/`` key, so the member
+takes it through one subscription (zenoh keeps a publisher's order only within one subscriber) and
+an outcome is never overtaken by the next round's seat.
 """
 
 from __future__ import annotations
@@ -34,12 +37,6 @@ def announce(zone: str) -> str:
 
 def result(zone: str) -> str:
     return f"{PREFIX}/{zone}/base/result"
-
-
-def base_broadcasts(zone: str) -> str:
-    """Announces and results under one key expression: a result overtaken by the next
-    announce (two subscribers) would look stale to the vehicle."""
-    return f"{PREFIX}/{zone}/base/*"
 
 
 def share(zone: str, recipient: str) -> str:
