@@ -331,7 +331,7 @@ def _inject(args: argparse.Namespace) -> int:
     from mpccsas.auth import Identity, KeyDirectory, Keyring
     from mpccsas.binding import Binding
     from mpccsas.errors import MpccsasError
-    from mpccsas.messages import Abort, Aggregate, Announce, Kind, Result, Share, Vector
+    from mpccsas.messages import Abort, Aggregate, Announce, Kind, Result, Seat, Share, Vector
     from nodes.net import lifecycle, reports, topics, zconfig
 
     zone, victim = args.zone, args.victim
@@ -358,6 +358,7 @@ def _inject(args: argparse.Namespace) -> int:
         # the result) and a later round has been announced: its frames become stale replays.
         seen: dict[int, dict[Kind, tuple[bytes, Any]]] = {}
         victim_seats: dict[int, Any] = {}
+        victim_seat_frames: dict[int, bytes] = {}
         sent_payloads: set[bytes] = set()
 
         def frames() -> Any:
@@ -386,6 +387,7 @@ def _inject(args: argparse.Namespace) -> int:
                     continue
                 if env.kind is Kind.SEAT:
                     victim_seats[message.round_id] = message  # its in-neighbours: whom to impersonate
+                    victim_seat_frames[message.round_id] = data
                     continue
                 seen.setdefault(message.round_id, {})[env.kind] = (data, message)
                 yield message
@@ -433,40 +435,46 @@ def _inject(args: argparse.Namespace) -> int:
         def signed(identity: Identity, message: Any) -> bytes:
             return Keyring(identity, directory, zone).pack(message)
 
+        def macd(identity: Identity, message: Any) -> bytes:
+            """Seats and a member's copy of an outcome are MAC'd for the victim alone."""
+            ring = Keyring(identity, directory, zone)
+            return ring.pack(message) if isinstance(message, Seat) else ring.pack_for(message, victim)
+
         share_key, agg_key = topics.share(zone, victim), topics.aggregate(zone)
-        ann_key, res_key = topics.announce(zone), topics.result(zone)
+        # A member takes the announce (in its seat) and the outcome from its own seat key.
+        seat_key = topics.seat(zone, victim)
+        stale_seat = victim_seat_frames[old]
+        next_seat = replace(victim_seats[new], round_id=new + 1, announce=replace(current, round_id=new + 1))
         garbage = b"\x92\xc4\x03not\xa5a frame"  # valid msgpack ([bin, str]), not an envelope
         r = new
-        stale_announce = stale[Kind.ANNOUNCE][0]
-        next_announce = replace(current, round_id=r + 1)
         payloads: list[tuple[str, str, str, bytes]] = [
             # (label, key, who must reject it, payload)
             ("share garbage", share_key, TARGET_VICTIM, garbage),
             ("aggregate garbage", agg_key, TARGET_BASE, b"\xff\x00\x13garbage"),
-            ("announce garbage", ann_key, TARGET_PARTICIPANTS, garbage),
-            ("result garbage", res_key, TARGET_PARTICIPANTS, b"\xc1"),
+            ("seat garbage", seat_key, TARGET_VICTIM, garbage),
+            ("result garbage", seat_key, TARGET_VICTIM, b"\xc1"),
             ("share truncated", share_key, TARGET_VICTIM, stale[Kind.SHARE][0][:-7]),
             ("aggregate truncated", agg_key, TARGET_BASE, stale[Kind.AGGREGATE][0][:-100]),
-            ("announce truncated", ann_key, TARGET_PARTICIPANTS, stale_announce[: len(stale_announce) // 2]),
-            ("result truncated", res_key, TARGET_PARTICIPANTS, stale[Kind.RESULT][0][:-1]),
+            ("seat truncated", seat_key, TARGET_VICTIM, stale_seat[: len(stale_seat) // 2]),
+            ("result truncated", seat_key, TARGET_VICTIM, stale[Kind.RESULT][0][:-1]),
             ("share stale round", share_key, TARGET_VICTIM, stale[Kind.SHARE][0]),
             ("aggregate stale round", agg_key, TARGET_BASE, stale[Kind.AGGREGATE][0]),
-            ("announce stale round", ann_key, TARGET_PARTICIPANTS, stale[Kind.ANNOUNCE][0]),
-            ("result stale round", res_key, TARGET_PARTICIPANTS, stale[Kind.RESULT][0]),
+            ("seat stale round", seat_key, TARGET_VICTIM, stale_seat),
+            ("result stale round", seat_key, TARGET_VICTIM, stale[Kind.RESULT][0]),
             ("share forged key", share_key, TARGET_VICTIM, sealed_share(impostor, r)),
             # Far ahead, so it is refused at once. (One a round or two ahead is buffered until its
             # round and only then refused; see the test module for why the tests do not send one.)
             ("share forged key, far future round", share_key, TARGET_VICTIM, sealed_share(impostor, r + 100)),
             ("aggregate forged key", agg_key, TARGET_BASE,
              signed(impostor, Aggregate(r, in_neighbour, zeros, BASE_ID, ad))),
-            ("announce forged key", ann_key, TARGET_PARTICIPANTS, signed(fake_base, next_announce)),
-            ("result forged key", res_key, TARGET_PARTICIPANTS,
-             signed(fake_base, Result(r, (0,), ad))),
-            ("abort forged key", res_key, TARGET_PARTICIPANTS, signed(fake_base, Abort(r, "forged"))),
+            ("seat forged key", seat_key, TARGET_VICTIM, macd(fake_base, next_seat)),
+            ("result forged key", seat_key, TARGET_VICTIM, macd(fake_base, Result(r, (0,), ad))),
+            ("result forged signature", seat_key, TARGET_VICTIM, signed(fake_base, Result(r, (0,), ad))),
+            ("abort forged key", seat_key, TARGET_VICTIM, macd(fake_base, Abort(r, "forged"))),
             ("share from a key not in the CA", share_key, TARGET_VICTIM, sealed_share(rogue, r)),
             ("aggregate from a key not in the CA", agg_key, TARGET_BASE,
              signed(rogue, Aggregate(r, ROGUE_ID, zeros, BASE_ID, ad))),
-            ("announce from a key not in the CA", ann_key, TARGET_PARTICIPANTS, signed(rogue, next_announce)),
+            ("seat from a key not in the CA", seat_key, TARGET_VICTIM, macd(rogue, next_seat)),
             ("report forged key", topics.report(zone), TARGET_OBSERVER,
              reports.pack(fake_base, "report", zone,
                           {"r": r, "status": "ok", "members": [], "reason": "", "idx": 0, "epoch": 0})),

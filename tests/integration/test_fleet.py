@@ -336,7 +336,8 @@ def test_bad_messages_are_rejected_and_change_no_result(procs: ProcSet, run: Fle
     # The launcher's observer refused the forged report and advice, and counted the garbage.
     rejected = harness.one_event(driver, "done")["observer_rejected"]
     assert rejected.get("auth", 0) >= 2, rejected  # the forged report and the forged advice
-    assert rejected.get("malformed", 0) >= 8, rejected
+    # garbage and truncated frames on the share and aggregate keys (the seat key it does not read)
+    assert rejected.get("malformed", 0) >= 4, rejected
     assert_all_stopped(driver, run.pgids)
 
 
