@@ -23,7 +23,21 @@ from .errors import ConfigError, LocalProtocolError, RemoteProtocolError
 from .events import Accepted, Decided, Output, Phase, RoundFailed
 from .graph import Digraph
 from .grid import SpeedGrid
-from .messages import Abort, Aggregate, Announce, AnyVec, Arithmetic, MaskMode, Message, Place, Result, Seat, kind_of
+from .messages import (
+    Abort,
+    Aggregate,
+    Announce,
+    AnyVec,
+    Arithmetic,
+    MaskMode,
+    Message,
+    Place,
+    Refinement,
+    Result,
+    Seat,
+    kind_of,
+)  # fmt: skip
+from .refine import Refine
 from .vehicle import mask_bound
 
 
@@ -40,6 +54,8 @@ class RoundParams:
     affine_b: float = 0.0
     timeout_s: float = 2.0
     cost_bound: float = 1.0e6
+    refine: Refine | None = None
+    """A refinement round after every decided round (mpccsas/refine.py), or none."""
 
     def __post_init__(self) -> None:
         ring.FixedPoint(self.frac_bits)
@@ -115,6 +131,11 @@ class _Collect:
     digest: bytes
     """codec.announce_digest of the announce: aggregates must carry it, the result does."""
     sums: dict[str, AnyVec] = field(default_factory=dict)
+    positions: tuple[int, ...] = ()
+    """The result's wire positions, once decided (a refinement's announce repeats them)."""
+    member_gone: bool = False
+    """A member left after the round was decided: it is not refined (the refinement would
+    need every member of this round and no one else)."""
 
     @property
     def announce(self) -> Announce:
@@ -167,6 +188,30 @@ class BaseStationMachine:
         if not names:
             raise LocalProtocolError("a round needs at least one member", round_id=None, sender=None,
                                      phase=self.phase.value)  # fmt: skip
+        return self._open(names, graph, now, epoch, None)
+
+    def refinable(self) -> bool:
+        """Whether :meth:`start_refinement` may follow now: the zone refines, and the last round
+        was decided and was not itself a refinement."""
+        r = self._round
+        return (self.params.refine is not None and r is not None and r.phase is Phase.DONE
+                and r.announce.refines is None and not r.member_gone)  # fmt: skip
+
+    def start_refinement(self, graph: Digraph, now: float, *, epoch: int = 0) -> list[Output]:
+        """Announce the refinement of the round just decided: the same members (the shell
+        checks they are all still there; a member that left since is a reason not to refine),
+        ``graph`` for the new round id, ``refine.m`` points, and in the announce the refined
+        round's id, digest and result positions, never the zoomed window (mpccsas/refine.py)."""
+        r = self._round
+        refine = self.params.refine
+        if not self.refinable() or r is None or refine is None:
+            raise LocalProtocolError("nothing to refine: no round was just decided, or the zone does not refine",
+                                     round_id=None, sender=None, phase=self.phase.value)  # fmt: skip
+        refines = Refinement(r.announce.round_id, r.digest, r.positions, refine.span)
+        return self._open(r.plan.members, graph, now, epoch, refines)
+
+    def _open(self, names: tuple[str, ...], graph: Digraph, now: float, epoch: int,
+              refines: Refinement | None) -> list[Output]:  # fmt: skip
         sub = Digraph.from_edges(names, {v: [t for t in graph.out.get(v, ()) if t in names] for v in names})
         dummy: str | None = None
         if sub.sinks():
@@ -179,7 +224,7 @@ class BaseStationMachine:
         out = {v: tuple(sub.out[v]) for v in names}
         try:
             root, round_seats = seats(names, out, dummy, self._next_round, p.mask is not MaskMode.AFFINE)
-            announce = self._announce(names, root, dummy, epoch)
+            announce = self._announce(names, root, dummy, epoch, refines)
         except ValueError as exc:  # an epoch or member set a message cannot carry
             raise LocalProtocolError(f"cannot announce: {exc}", round_id=self._next_round, sender=None,
                                      phase=self.phase.value) from exc  # fmt: skip
@@ -198,16 +243,19 @@ class BaseStationMachine:
         output.extend(round_seats)
         return output
 
-    def _announce(self, names: tuple[str, ...], root: bytes, dummy: str | None, epoch: int) -> Announce:
+    def _announce(
+        self, names: tuple[str, ...], root: bytes, dummy: str | None, epoch: int, refines: Refinement | None
+    ) -> Announce:
         p = self.params
+        m = p.grid.m if refines is None or p.refine is None else p.refine.m
         return Announce(
             round_id=self._next_round, zone=p.zone, base=self.base_id, n_members=len(names), leader=names[0],
             members_digest=roster.members_digest(names), roster=root,
             n_contributors=len(names) + (dummy is not None), dummy=dummy,
-            grid_lo_kmh=p.grid.lo_kmh, grid_hi_kmh=p.grid.hi_kmh, grid_m=p.grid.m,
+            grid_lo_kmh=p.grid.lo_kmh, grid_hi_kmh=p.grid.hi_kmh, grid_m=m,
             arithmetic=p.arithmetic, frac_bits=p.frac_bits, mask=p.mask,
             affine_a=p.affine_a, affine_b=p.affine_b, timeout_s=p.timeout_s, epoch=epoch,
-            cost_bound=p.cost_bound,
+            cost_bound=p.cost_bound, refines=refines,
         )  # fmt: skip
 
     def handle(self, message: Message, now: float, sender: str | None = None) -> list[Output]:
@@ -246,10 +294,13 @@ class BaseStationMachine:
         return [*accepted, *self._decide(r)]
 
     def member_left(self, member: str, now: float) -> list[Output]:
-        """A member vanished: the current round cannot complete correctly, so abort it."""
+        """A member vanished: the current round cannot complete correctly, so abort it (and a
+        decided round it was in is not refined)."""
         r = self._round
         if r is not None and r.phase is Phase.COLLECTING and member in r.plan.members:
             return self._abort(f"member {member} left")
+        if r is not None and r.phase is Phase.DONE and member in r.plan.members:
+            r.member_gone = True
         return []
 
     def tick(self, now: float) -> list[Output]:
@@ -318,6 +369,7 @@ class BaseStationMachine:
         values = total.view(np.int64) if a.arithmetic is Arithmetic.RING else total
         positions = tuple(int(i) for i in np.flatnonzero(values == values.min()))
         r.phase = Phase.DONE
+        r.positions = positions
         return [Result(a.round_id, positions, r.digest), Decided(a.round_id, positions, r.plan.members)]
 
     def _abort(self, reason: str) -> list[Output]:

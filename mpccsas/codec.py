@@ -15,7 +15,8 @@ Bodies (all keys required, no others allowed)::
 
     announce : r:int z:str base:str n:int lead:str md:bin(32) ro:bin(32) nc:int dummy:str|nil
                lo:float hi:float m:int ar:str fb:int mask:str a:float b:float to:float ep:int
-               cb:float
+               cb:float [rf:REFINES, only in a refinement round]
+    REFINES  : [r:int, ad:bin(32), idx:[int], span:float]   (the round it refines: refine.py)
     seat     : r:int node:str i:int out:[str] in:[str] path:[bin(32)] pl:[PLACE] mem:[str]
     PLACE    : [i:int, node:str, detail:bin(32), path:[bin(32)]]
     share    : r:int from:str to:str sealed:bin
@@ -63,6 +64,7 @@ from .messages import (
     Message,
     Nack,
     Place,
+    Refinement,
     Result,
     Seat,
     Share,
@@ -108,6 +110,10 @@ BODY_KEYS: dict[Kind, frozenset[str]] = {
     Kind.RESULT: frozenset({"r", "idx", "ad"}),
     Kind.ABORT: frozenset({"r", "why"}),
 }
+
+
+REFINE_ANNOUNCE_KEYS = BODY_KEYS[Kind.ANNOUNCE] | {"rf"}
+"""A refinement round's announce: one key more, so other announces keep their bytes."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -210,6 +216,18 @@ def _place(value: Any, what: str) -> Place:
     return place
 
 
+def _refinement(value: Any, what: str) -> Refinement:
+    if type(value) is not list or len(value) != 4:
+        raise CodecError(f"{what}: expected [round, digest, positions, span]")
+    rid, ad, idx, span = value
+    if type(rid) is not int or type(ad) is not bytes or type(idx) is not list or type(span) is not float:
+        raise CodecError(f"{what}: expected [int, bin, [int], float]")
+    if any(type(i) is not int for i in idx):
+        raise CodecError(f"{what}: expected a list of int positions")
+    rf: Refinement = _build(Refinement, what, round_id=rid, announce_digest=ad, wire_indices=tuple(idx), span=span)
+    return rf
+
+
 def _build(cls: type, what: str, **kwargs: Any) -> Any:
     try:
         return cls(**kwargs)
@@ -260,6 +278,9 @@ def encode_body(message: Message) -> bytes:
             "mask": message.mask.value, "a": float(message.affine_a), "b": float(message.affine_b),
             "to": float(message.timeout_s), "ep": message.epoch, "cb": float(message.cost_bound),
         }  # fmt: skip
+        if message.refines is not None:
+            rf = message.refines
+            obj["rf"] = [rf.round_id, rf.announce_digest, list(rf.wire_indices), float(rf.span)]
     elif isinstance(message, (Share, GroupKey, Nack)):
         obj = {"r": message.round_id, "from": message.sender, "to": message.recipient, "sealed": message.sealed}
     elif isinstance(message, Aggregate):
@@ -292,12 +313,15 @@ _SEALED_TYPES: dict[Kind, type] = {Kind.SHARE: Share, Kind.GROUPKEY: GroupKey, K
 def decode_body(kind: Kind, body: bytes) -> Message:
     """Decode a body of a known kind. Raises CodecError on anything malformed."""
     what = kind.value
-    m = _map(unpack_limited(body, what, BODY_LIMITS), BODY_KEYS[kind], what)
+    raw = unpack_limited(body, what, BODY_LIMITS)
+    keys = REFINE_ANNOUNCE_KEYS if kind is Kind.ANNOUNCE and type(raw) is dict and "rf" in raw else BODY_KEYS[kind]
+    m = _map(raw, keys, what)
     r = _typed(m, "r", int, what)
     if kind is Kind.ANNOUNCE:
         dummy = m["dummy"]
         if dummy is not None and type(dummy) is not str:
             raise CodecError(f"{what}.dummy: expected str or nil")
+        refines = _refinement(m["rf"], f"{what}.rf") if "rf" in m else None
         return _build(  # type: ignore[no-any-return]
             Announce, what, round_id=r, zone=_typed(m, "z", str, what), base=_typed(m, "base", str, what),
             n_members=_typed(m, "n", int, what), leader=_typed(m, "lead", str, what),
@@ -308,7 +332,7 @@ def decode_body(kind: Kind, body: bytes) -> Message:
             frac_bits=_typed(m, "fb", int, what), mask=_enum(MaskMode, _typed(m, "mask", str, what), what),
             affine_a=_typed(m, "a", float, what), affine_b=_typed(m, "b", float, what),
             timeout_s=_typed(m, "to", float, what), epoch=_typed(m, "ep", int, what),
-            cost_bound=_typed(m, "cb", float, what),
+            cost_bound=_typed(m, "cb", float, what), refines=refines,
         )  # fmt: skip
     if kind is Kind.SEAT:
         places = tuple(_place(p, f"{what}.pl") for p in _typed(m, "pl", list, what))

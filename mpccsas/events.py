@@ -34,6 +34,9 @@ class Advice:
     round_id: int
     speed_kmh: float
     grid_index: int
+    refines: int | None = None
+    """Set for a refinement round's advice: the round it refined (whose advice stands if this
+    round fails)."""
 
 
 @dataclass(frozen=True, slots=True)

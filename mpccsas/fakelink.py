@@ -11,7 +11,7 @@ the nacks and resends that recover a lost frame run as they would on a real cloc
 from __future__ import annotations
 
 from collections import Counter, deque
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -64,6 +64,7 @@ class FakeLink:
         shuffle: np.random.Generator | None = None,
         loss: float = 0.0,
         loss_rng: np.random.Generator | None = None,
+        drop: Callable[[str, Message], bool] | None = None,
     ) -> None:
         if not 0.0 <= loss < 1.0 or (loss and loss_rng is None):
             raise ValueError("loss must be in [0, 1) and a loss needs a loss_rng")
@@ -73,6 +74,8 @@ class FakeLink:
         self._shuffle = shuffle
         self._loss = loss
         self._loss_rng = loss_rng
+        self.drop = drop
+        """Frames for which ``drop(recipient, message)`` holds are lost (tests: a missed result)."""
         self._queue: deque[tuple[str, bytes]] = deque()
 
     def _post(self, sender: str, message: Message, outcome: RoundOutcome) -> None:
@@ -90,7 +93,8 @@ class FakeLink:
         for t in targets:
             outcome.bytes_by_kind[kind] += len(data)
             outcome.messages_by_kind[kind] += 1
-            if v2v and self._loss and self._loss_rng is not None and self._loss_rng.random() < self._loss:
+            lost = v2v and self._loss and self._loss_rng is not None and self._loss_rng.random() < self._loss
+            if lost or (self.drop is not None and self.drop(t, message)):
                 outcome.lost_by_kind[kind] += 1
                 continue
             self._queue.append((t, data))
@@ -124,6 +128,27 @@ class FakeLink:
         or aborts."""
         outcome = RoundOutcome()
         self._emit(self.base.base_id, self.base.start_round(members, graph, now, epoch=epoch), outcome)
+        return self._finish(now, outcome)
+
+    def run_refined(
+        self, members: Iterable[str], graph: Digraph, now: float = 0.0, epoch: int = 0, *,
+        refine_graph: Digraph | None = None, between: Callable[[], None] | None = None,
+    ) -> tuple[RoundOutcome, RoundOutcome | None]:  # fmt: skip
+        """A round and, if it was decided and the zone refines, its refinement round (over
+        ``refine_graph``, default ``graph``). ``between`` runs in between (tests use it to lose a
+        result or drop a member). Returns both outcomes (None: no refinement was started)."""
+        first = self.run_round(members, graph, now, epoch)
+        if between is not None:
+            between()
+        if not self.base.refinable():
+            return first, None
+        second = RoundOutcome()
+        now = first.ended_at
+        outputs = self.base.start_refinement(refine_graph or graph, now, epoch=epoch)
+        self._emit(self.base.base_id, outputs, second)
+        return first, self._finish(now, second)
+
+    def _finish(self, now: float, outcome: RoundOutcome) -> RoundOutcome:
         self.drain(now, outcome)
         while self.base.in_progress():
             waits = [d for p in self.participants.values() if (d := p.deadline()) is not None]

@@ -137,6 +137,36 @@ class Vector:
 
 
 @dataclass(frozen=True, slots=True)
+class Refinement:
+    """What an announce of a refinement round (mpccsas/refine.py) says of the round it refines:
+    its id, its announce's digest, its result's wire positions (so a member that missed that
+    result decodes it from here) and the zoom's half-width in steps of its grid. Never the
+    zoomed window: in a permuted round only the members know where it lies."""
+
+    round_id: int
+    announce_digest: bytes
+    wire_indices: tuple[int, ...]
+    span: float
+
+    def __post_init__(self) -> None:
+        _check_round(self.round_id)
+        _check_digest(self.announce_digest)
+        idx = self.wire_indices
+        if not isinstance(idx, tuple) or not 0 < len(idx) <= MAX_GRID:
+            raise ValueError("refined wire_indices must be a tuple of 1..MAX_GRID positions")
+        if any(isinstance(i, bool) or not isinstance(i, int) or not 0 <= i < MAX_GRID for i in idx):
+            raise ValueError("refined wire_indices must be positions in range")
+        if any(b <= a for a, b in itertools.pairwise(idx)):
+            raise ValueError("refined wire_indices must be strictly ascending")
+        if (
+            isinstance(self.span, bool)
+            or not isinstance(self.span, float)
+            or not (math.isfinite(self.span) and self.span > 0)
+        ):
+            raise ValueError("refinement span must be a positive finite float")
+
+
+@dataclass(frozen=True, slots=True)
 class Announce:
     """A round's public terms, the same for everybody and of constant size: who takes part
     comes in each contributor's :class:`Seat`, authenticated by the ``roster`` root."""
@@ -166,6 +196,9 @@ class Announce:
     epoch: int
     cost_bound: float
     """Public bound on |f_i(s)|; with the mask and N it proves the ring sum cannot overflow."""
+    refines: Refinement | None = None
+    """Set in a refinement round: the round it zooms into (its grid_m is the refinement's m,
+    its grid bounds the refined round's)."""
 
     def __post_init__(self) -> None:
         _check_round(self.round_id)
@@ -201,6 +234,8 @@ class Announce:
             raise ValueError("epoch must be an int in [0, 2^63)")
         if not (math.isfinite(self.cost_bound) and self.cost_bound > 0):
             raise ValueError("cost_bound must be a positive number")
+        if self.refines is not None and self.refines.round_id >= self.round_id:
+            raise ValueError("a refinement refines an earlier round")
 
     @property
     def dtype(self) -> str:

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from .errors import ConfigError
 from .grid import SpeedGrid
 from .messages import Announce, Arithmetic, MaskMode, Seat
+from .refine import Refine
 
 DEFAULT_MASKS = frozenset({MaskMode.GROUP, MaskMode.GROUP_PERMUTED})
 GraphCheck = Callable[[Announce, Seat], str | None]
@@ -43,6 +44,9 @@ class Policy:
     arithmetic: Arithmetic | None = None
     mapping: tuple[float, float] | None = None
     graph_check: GraphCheck | None = field(default=None, compare=False)
+    refine: Refine | None = None
+    """The zone's ``[round] refine``: a refinement round must repeat its m and span (None, with a
+    zone grid given: refinement rounds are refused)."""
 
     def __post_init__(self) -> None:
         if not self.masks:
@@ -60,8 +64,15 @@ class Policy:
             return "mask"
         if self.zone is not None and a.zone != self.zone:
             return "zone"
+        m = None if self.grid is None else self.grid.m
+        if a.refines is not None and self.grid is not None:
+            # A refinement's window is the members' own work (refine.zoom); what the base may
+            # choose, the number of points and the span, must be the zone's.
+            if self.refine is None or a.refines.span != self.refine.span:
+                return "refine"
+            m = self.refine.m
         if self.grid is not None and (a.grid_lo_kmh, a.grid_hi_kmh, a.grid_m) != (
-            self.grid.lo_kmh, self.grid.hi_kmh, self.grid.m,
+            self.grid.lo_kmh, self.grid.hi_kmh, m,
         ):  # fmt: skip
             return "grid"
         if self.cost_bound is not None and a.cost_bound != self.cost_bound:

@@ -29,10 +29,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from . import codec, masks, ring, roster, sharing
+from . import codec, masks, refine, ring, roster, sharing
 from .binding import NO_DIGEST, Binding
 from .errors import AuthError, CodecError, LocalProtocolError, MpccsasError, RemoteProtocolError
 from .events import Accepted, Advice, Clipped, Output, Phase, Refused, Rejected, RoundFailed, Sealer
+from .grid import SpeedGrid
 from .messages import (
     Abort,
     Aggregate,
@@ -159,6 +160,12 @@ class _Round:
     started: float = 0.0
     nacks: int = 0
     """Nack rounds so far (a round that needed none measures how long shares take)."""
+    group_key: bytes | None = None
+    """The group key our mask came from (a refinement of this round reuses it)."""
+    speeds: F64 | None = None
+    """A refinement round's zoomed grid, which we worked out ourselves (None: the announced grid)."""
+    refine_problem: str | None = None
+    """Why we cannot take part in this refinement round (we sit it out), or None."""
 
 
 class ParticipantMachine:
@@ -278,10 +285,12 @@ class ParticipantMachine:
             raise self._error(f"announce is for zone {a.zone!r}", a)
         self._last_round_id = a.round_id
         out: list[Output] = [Accepted(a.round_id, "announce", a.base)] if self.transcript else []
+        fresh = _Round(a, Phase.AWAITING_SEAT, now + a.timeout_s, frozenset(), codec.announce_digest(a))
+        out.extend(self._carry(current, fresh, now))
         if current is not None and current.phase in IN_PROGRESS:
             out.append(RoundFailed(current.announce.round_id, "superseded by a newer round"))
         self._drop_buffer_below(a.round_id)
-        self._round = _Round(a, Phase.AWAITING_SEAT, now + a.timeout_s, frozenset(), codec.announce_digest(a))
+        self._round = fresh
         for seat in self._early_seats.pop(a.round_id, []):
             if seat_problem(a, seat, self.node_id) is None:
                 out.extend(self._on_seat(seat, now))
@@ -505,6 +514,11 @@ class ParticipantMachine:
         """Why this node takes no part in ``a`` seated at ``seat`` (its policy), or None."""
         return None
 
+    def _carry(self, prev: _Round | None, fresh: _Round, now: float) -> list[Output]:
+        """What a new round takes over from the one it follows (a refinement: the zoomed grid
+        and the group key); may end ``prev`` first. Nothing, for the dummy."""
+        return []
+
     def _start(self, r: _Round) -> list[Output]:
         return []
 
@@ -583,11 +597,37 @@ class VehicleMachine(ParticipantMachine):
         self._policy = policy
 
     def _refusal(self, a: Announce, seat: Seat) -> str | None:
-        return None if self._policy is None else self._policy.refusal(a, seat)
+        policy = None if self._policy is None else self._policy.refusal(a, seat)
+        return policy if policy is not None else self._current().refine_problem
+
+    # ------------------------------------------------------------ refinement (refine.py)
+    def _carry(self, prev: _Round | None, fresh: _Round, now: float) -> list[Output]:
+        """A refinement round: work out its zoomed grid from the refined round's answer and
+        keep that round's group key. A member whose copy of the refined round's result got
+        lost takes it from the announce (signed by the base like the result), adopting that
+        round's advice first. Anything that does not add up (we did not share in that round,
+        another member set, mask or grid, a result that differs from the one we got) makes
+        us sit the refinement out, like a policy refusal."""
+        ref = fresh.announce.refines
+        if ref is None:
+            return []
+        problem = _refine_problem(prev, fresh.announce)
+        if problem is not None or prev is None or prev.mask is None:
+            fresh.refine_problem = problem or "refine_member"
+            return []
+        out: list[Output] = []
+        if prev.phase is Phase.AWAITING_RESULT:
+            out = self._on_result(Result(ref.round_id, ref.wire_indices, ref.announce_digest), now)
+        index = max(prev.mask.grid_index(i) for i in ref.wire_indices)
+        first = prev.announce
+        grid = SpeedGrid(first.grid_lo_kmh, first.grid_hi_kmh, first.grid_m)
+        fresh.speeds = refine.zoom(grid, index, ref.span, fresh.announce.grid_m).speeds()
+        fresh.group_key = prev.group_key
+        return out
 
     def _start(self, r: _Round) -> list[Output]:
         a = r.announce
-        speeds = np.linspace(a.grid_lo_kmh, a.grid_hi_kmh, a.grid_m)
+        speeds = r.speeds if r.speeds is not None else np.linspace(a.grid_lo_kmh, a.grid_hi_kmh, a.grid_m)
         values = np.asarray(self._cost(speeds), dtype=np.float64)
         if values.shape != speeds.shape or not np.all(np.isfinite(values)):
             raise LocalProtocolError("cost model returned a malformed vector", round_id=a.round_id,
@@ -602,6 +642,9 @@ class VehicleMachine(ParticipantMachine):
         r.values = values
         if a.mask is MaskMode.AFFINE:
             return [*out, *self._share(r, None)]
+        if a.refines is not None:
+            # The same members as the refined round, under the same group key: no key exchange.
+            return [*out, *self._share(r, r.group_key)]
         if a.leader != self.node_id:
             r.phase = Phase.AWAITING_KEY  # the leader's key is on its way (or buffered)
             return out
@@ -627,6 +670,7 @@ class VehicleMachine(ParticipantMachine):
         assert r.values is not None
         values = r.values
         r.mask = round_mask(a, key)
+        r.group_key = key
         assert r.seat is not None
         outs = r.seat.out
         k = len(outs) + 1
@@ -655,10 +699,36 @@ class VehicleMachine(ParticipantMachine):
         a = r.announce
         # The highest speed among the tied minima: the oracle's rule (optimum.argmin_highest).
         index = max(r.mask.grid_index(i) for i in res.wire_indices)
-        speed = float(np.linspace(a.grid_lo_kmh, a.grid_hi_kmh, a.grid_m)[index])
+        speeds = r.speeds if r.speeds is not None else np.linspace(a.grid_lo_kmh, a.grid_hi_kmh, a.grid_m)
+        speed = float(speeds[index])
         if self._policy is not None and not self._policy.advice_allowed(speed):
             return [Refused(a.round_id, "advice_band")]
-        return [Advice(a.round_id, speed, index)]
+        return [Advice(a.round_id, speed, index, None if a.refines is None else a.refines.round_id)]
+
+
+def _refine_problem(prev: _Round | None, a: Announce) -> str | None:
+    """Why a member cannot take part in refinement ``a`` after its round ``prev`` (None: it can)."""
+    ref = a.refines
+    assert ref is not None
+    if prev is None or prev.announce.round_id != ref.round_id or prev.digest != ref.announce_digest:
+        return "refine_member"  # not in the refined round, or another announce of it
+    first = prev.announce
+    if first.refines is not None:
+        return "refine_chain"  # one refinement per round, not a zoom into a zoom
+    if (a.members_digest, a.n_members, a.leader) != (first.members_digest, first.n_members, first.leader):
+        return "refine_members"  # round 1's key must not reach anyone new, nor be missing
+    if (a.mask, a.arithmetic, a.grid_lo_kmh, a.grid_hi_kmh) != (first.mask, first.arithmetic, first.grid_lo_kmh,
+                                                                first.grid_hi_kmh):  # fmt: skip
+        return "refine_terms"
+    if prev.phase is Phase.DONE:
+        got = prev.ended_by
+        if not isinstance(got, Result) or got.wire_indices != ref.wire_indices:
+            return "refine_result"  # the announce contradicts the result we took
+    elif prev.phase is not Phase.AWAITING_RESULT:
+        return "refine_member"  # we did not share in it, or it ended without a result for us
+    if ref.wire_indices[-1] >= first.grid_m:
+        return "refine_result"
+    return None
 
 
 class DummyMachine(ParticipantMachine):
