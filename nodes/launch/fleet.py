@@ -19,8 +19,9 @@ from pathlib import Path
 from typing import Any
 
 from mpccsas.emissions import CostModel
-from mpccsas.errors import ConfigError
-from mpccsas.optimum import grid_optimum
+from mpccsas.errors import ConfigError, CostModelError
+from mpccsas.optimum import continuous_optimum, cost_accuracy, grid_optimum, speed_accuracy
+from mpccsas.refine import two_round_oracle
 from nodes.launch.procs import Proc, ProcError
 from nodes.launch.starter import METHODS, Starter
 from nodes.net import keys as keyfiles
@@ -88,6 +89,8 @@ class Fleet:
     log_level: str = "WARNING"
     procs: dict[str, Proc] = field(default_factory=dict)
     models: dict[str, CostModel] = field(default_factory=dict)
+    _optima: dict[tuple[str, ...], float] = field(default_factory=dict)
+    """Member set -> its true continuous optimum (km/h), for the records' accuracies."""
     model_names: dict[str, str] = field(default_factory=dict)
     started_counts: dict[str, int] = field(default_factory=lambda: {"vehicles": 0, "base": 0, "dummy": 0})
     checked_out: int = 0
@@ -295,8 +298,18 @@ class Fleet:
         latency_ms = latency if latency is not None else (rep["t_end"] - rep["t_announce"]) * 1e3
         oracle = None
         known = [m for m in members if m in self.models]
+        refines = rep.get("refines", -1)
+        refined = type(refines) is int and refines >= 0 and self.zone.round.refine is not None
+        accuracy: dict[str, float] = {}
         if members and len(known) == len(members):
-            oracle = grid_optimum([self.models[m] for m in members], self.zone.round.grid)[1]
+            models = [self.models[m] for m in members]
+            refine = self.zone.round.refine
+            # A refinement's oracle: the arg-min on the grid zoomed around the refined round's
+            # oracle (that round's own record checks that its advice was that oracle).
+            oracle = (two_round_oracle(models, self.zone.round.grid, refine)[1] if refined and refine is not None
+                      else grid_optimum(models, self.zone.round.grid)[1])  # fmt: skip
+            if advised is not None:
+                accuracy = self._accuracy(tuple(sorted(members)), advised)
         return {
             "round": int(rep["r"]), "members": members, "status": rep["status"], "M": int(rep["M"]),
             "advised_speed_kmh": advised, "oracle_speed_kmh": oracle, "latency_ms": latency_ms,
@@ -305,7 +318,23 @@ class Fleet:
             "min_coalition": rep.get("min_coalition"), "exposed_to_base": rep.get("exposed_to_base", []),
             "t_announce": rep.get("t_announce"), "t_end": rep.get("t_end"),
             "adopted": {m: a["speed"] for m, a in view.advice.items()},
+            "refined": refined, "refines": refines if refined else None, **accuracy,
         }  # fmt: skip
+
+    def _accuracy(self, members: tuple[str, ...], advised: float) -> dict[str, float]:
+        """Speed and cost accuracy of ``advised`` against the members' true continuous optimum."""
+        best = self._optima.get(members)
+        models = [self.models[m] for m in members]
+        if best is None:
+            grid = self.zone.round.grid
+            best = self._optima[members] = continuous_optimum(models, grid.lo_kmh, grid.hi_kmh).speed_kmh
+        try:
+            return {
+                "speed_accuracy": speed_accuracy(advised, best),
+                "cost_accuracy": cost_accuracy(models, advised, best),
+            }
+        except (ValueError, CostModelError):
+            return {}  # costs that are not positive: the ratios say nothing
 
 
 def record_finished(fleet: Fleet, observer: Observer, done: dict[int, dict[str, Any]]) -> list[dict[str, Any]]:

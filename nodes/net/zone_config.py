@@ -17,6 +17,8 @@ rule. Example (configs/paper_case1.toml)::
     mapping = [1.0, 0.0]    # g(x) = a x + b for mask = "affine"
     frac_bits = 16
     cost_bound = 1.0e6      # public bound on |f_i(s)|: proves the ring sum cannot overflow
+    refine = {m = 10, span = 0.5}  # optional: a second round of m points over [s - w, s + w]
+                            # around the first round's answer s, w = span steps of the first grid
 
     [graph]
     topology = "ring"       # ring | complete | random-out | bridge
@@ -45,6 +47,7 @@ from mpccsas.errors import ConfigError
 from mpccsas.grid import SpeedGrid
 from mpccsas.messages import Arithmetic, MaskMode, valid_id
 from mpccsas.policy import DEFAULT_MASKS, GraphCheck, Policy
+from mpccsas.refine import Refine
 
 TOPOLOGIES = ("ring", "complete", "random-out", "bridge")
 HIGHWAY_TABLES = frozenset({"road", "simulation", "vehicle_types", "participation", "coverage", "v2v"})
@@ -100,7 +103,7 @@ class ZoneConfig:
         return Policy(
             masks=p.masks, min_members=p.min_members, min_out=p.min_out, advice_kmh=band, zone=r.zone,
             grid=r.grid, cost_bound=r.cost_bound, arithmetic=r.arithmetic, mapping=(r.affine_a, r.affine_b),
-            graph_check=graph_check,
+            graph_check=graph_check, refine=r.refine,
         )  # fmt: skip
 
     def vehicle_ids(self) -> list[tuple[str, str]]:
@@ -134,7 +137,8 @@ def parse(data: dict[str, Any], name: str = "<config>") -> ZoneConfig:
     rnd = data.get("round", {})
     graph = data.get("graph", {})
     _only(zone, {"id", "period_s", "timeout_s"}, "zone")
-    _only(rnd, {"m", "lo_kmh", "hi_kmh", "arithmetic", "mask", "mapping", "frac_bits", "cost_bound"}, "round")
+    _only(rnd, {"m", "lo_kmh", "hi_kmh", "arithmetic", "mask", "mapping", "frac_bits", "cost_bound", "refine"},
+          "round")  # fmt: skip
     _only(graph, {"topology", "out_degree", "seed"}, "graph")
     zone_id = _get(zone, "id", str, "zone", "zone-0")
     if not valid_id(zone_id):
@@ -161,6 +165,7 @@ def parse(data: dict[str, Any], name: str = "<config>") -> ZoneConfig:
         frac_bits=_get(rnd, "frac_bits", int, "round", 16),
         timeout_s=float(_get(zone, "timeout_s", (int, float), "zone", 2.0)),
         cost_bound=float(_get(rnd, "cost_bound", (int, float), "round", 1.0e6)),
+        refine=_refine(rnd.get("refine")),
     )  # fmt: skip
     topology = _get(graph, "topology", str, "graph", "ring")
     if topology not in TOPOLOGIES:
@@ -191,6 +196,19 @@ def parse(data: dict[str, Any], name: str = "<config>") -> ZoneConfig:
         tuple(fleet),
         policy,
     )
+
+
+def _refine(table: object) -> Refine | None:
+    """``[round] refine = {m = 10, span = 0.5}`` (absent: no refinement round)."""
+    if table is None:
+        return None
+    if not isinstance(table, dict):
+        raise ConfigError(f"round.refine: must be a table {{m = ..., span = ...}}, got {table!r}")
+    _only(table, {"m", "span"}, "round.refine")
+    if "m" not in table or "span" not in table:
+        raise ConfigError("round.refine: needs both m (points of the second round) and span (its half-width in "
+                          "steps of the first grid)")  # fmt: skip
+    return Refine(table["m"], table["span"])
 
 
 def _policy(table: dict[str, Any], params: RoundParams) -> PolicyConfig:

@@ -108,6 +108,8 @@ class BaseNode:
     sat_out: int = 0
     """Member-rounds left out because the vehicles' policy would refuse them (no vehicle to
     share with, or too few members)."""
+    refine_due: bool = False
+    """A round was just decided and the zone refines: its refinement round goes next."""
 
     def on_item(self, item: Item) -> None:
         if item.tag == "member":
@@ -228,6 +230,10 @@ class BaseNode:
         self._retry_uncertified(now)
         if self.machine.in_progress():
             return 0.02
+        if self.refine_due:
+            self.refine_due = False
+            self._start_refinement(now)
+            return 0.02
         if self.schedule == "step":
             if self.step_pending:
                 absent = (self.bridge_members or set()) - self.members
@@ -264,6 +270,30 @@ class BaseNode:
             outputs = self.machine.start_round(members, graph, now, epoch=self.bridge_epoch)
         except MpccsasError as exc:
             self.rt.log.error("cannot start a round: %s", codec.show(str(exc), 200))
+            return
+        self.timing = _Timing(time.time(), self.bridge_epoch, round_id=rid, coalitions=self._coalitions())
+        self._emit(outputs)
+
+    def _start_refinement(self, now: float) -> None:
+        """The refinement of the round just decided, over exactly its members (mpccsas/refine.py):
+        if one of them left or would sit out now, there is none, and the members keep the
+        decided round's advice."""
+        plan = self.machine.plan
+        if plan is None or not self.machine.refinable():
+            return
+        members = list(plan.members)
+        rid = self.machine.next_round_id
+        if not set(members) <= set(self.round_members()):
+            self.rt.log.info("round %d not refined: a member left", plan.announce.round_id)
+            return
+        seated, graph = round_members_for(members, self.zone.graph, self.zone.policy, rid, self.bridge_graph)
+        if sorted(seated) != sorted(members):
+            self.rt.log.info("round %d not refined: a member would sit out", plan.announce.round_id)
+            return
+        try:
+            outputs = self.machine.start_refinement(graph, now, epoch=self.bridge_epoch)
+        except MpccsasError as exc:
+            self.rt.log.error("cannot start a refinement: %s", codec.show(str(exc), 200))
             return
         self.timing = _Timing(time.time(), self.bridge_epoch, round_id=rid, coalitions=self._coalitions())
         self._emit(outputs)
@@ -307,6 +337,7 @@ class BaseNode:
                 self._report(
                     o.round_id, "ok", o.members, reason="", wire_index=o.wire_indices[0], ties=len(o.wire_indices)
                 )
+                self.refine_due = self.machine.refinable()
             elif isinstance(o, RoundFailed):
                 plan = self.machine.plan
                 members = plan.members if plan is not None and plan.announce.round_id == o.round_id else ()
@@ -332,6 +363,7 @@ class BaseNode:
         blamed: tuple[str, ...] = (),
     ) -> None:
         a = self.machine.current
+        refines = a.refines.round_id if a is not None and a.round_id == round_id and a.refines is not None else -1
         body = {
             "r": round_id, "status": status, "members": list(members), "reason": reason, "idx": wire_index,
             "ties": ties, "blamed": list(blamed), "excluded": sorted(self.excluded()),
@@ -340,6 +372,7 @@ class BaseNode:
             "aggregate_bytes": self.timing.aggregate_bytes, "control_bytes": self.timing.control_bytes,
             "min_coalition": min(self.timing.coalitions.values(), default=0), "sat_out": self.sat_out,
             "exposed_to_base": sorted(v for v, n in self.timing.coalitions.items() if n <= 1),
+            "refines": refines,
         }  # fmt: skip
         self.rt.publish_report(topics.report(self.rt.zone), "report", body)
 

@@ -226,6 +226,8 @@ class ParticipantNode:
                 count, size = self.shares_put.pop(o.round_id, (0, 0))
                 body = {"r": o.round_id, "speed": o.speed_kmh, "idx": o.grid_index, "t": t_wall,
                         "share_count": count, "share_bytes": size}  # fmt: skip
+                if o.refines is not None:
+                    body["refines"] = o.refines  # this advice supersedes that round's
                 self._send_advice(o.round_id, body)
             elif isinstance(o, RoundFailed):
                 self.rt.log.info("round %d failed: %s", o.round_id, o.reason)
