@@ -312,4 +312,3 @@ def test_no_refinement_of_a_refinement_and_none_without_refine() -> None:
     only, none = plain.run_refined(ids, Digraph.ring(ids))
     assert none is None and not plain_base.refinable()
     assert all(isinstance(a, Advice) and a.refines is None for a in only.advice.values())
-
