@@ -26,6 +26,9 @@ bench.json keys:
   after a router restart (``router_restart_s``), a base station restart (``base_restart_s``),
   and a vehicle cut off by the network (``partition_excluded_s``; None and ``partition_skipped``
   without network namespaces); see nodes.bench.faults.
+- ``accuracy``: paper case 3 against its true optimum, one round at M = 10..100 and M = 10 with a
+  refinement of 10 (mpccsas/refine.py): ``[{M, refine, speed_accuracy, cost_accuracy, bytes, ...}]``;
+  see nodes.bench.accuracy.
 - ``host``: cpus, versions, load averages at start and end, timestamp. ``config``, ``wall_s``,
   ``errors`` (measurements that failed; the exit code is then 1) and ``router_endpoint``.
 """
@@ -46,6 +49,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from mpccsas.errors import ConfigError, MpccsasError
+from nodes.bench import accuracy as bench_accuracy
 from nodes.bench import faults as bench_faults
 from nodes.bench import fleet as bench_fleet
 from nodes.bench import loss as bench_loss
@@ -328,6 +332,10 @@ def run(args: argparse.Namespace) -> int:
         with console.status("fake-link rounds by zone size") as status:
             scaled = functools.partial(bench_micro.scale, settings.scale_ns, progress=status.update)
             doc["scale"] = run_.attempt("scale", scaled)
+        with console.status("accuracy: M = 10..100 against 10 + a refinement of 10") as status:
+            doc["accuracy"] = run_.attempt(
+                "accuracy", functools.partial(bench_accuracy.measure, progress=status.update)
+            )
         run_.step("bytes on the wire, per-operation costs")
         doc["bytes"] = bench_micro.wire_bytes()
         with console.status("per-operation costs"):

@@ -19,7 +19,8 @@ from tests.integration.procs import ProcSet, python_argv
 pytestmark = pytest.mark.integration
 
 BENCH_EXIT_S = 240.0
-SECTIONS = ("fanout_vs_round", "express", "mpc_vs_dpcsas", "bytes", "crypto_codec", "host", "scale", "loss")
+SECTIONS = ("fanout_vs_round", "express", "mpc_vs_dpcsas", "bytes", "crypto_codec", "host", "scale", "loss",
+            "accuracy")  # fmt: skip
 
 
 def live_pids_mentioning(text: str) -> list[int]:
@@ -84,6 +85,12 @@ def test_quick_bench_writes_every_section_and_leaves_no_process(procs: ProcSet, 
     loss = {e["p"]: e for e in doc["loss"]}
     assert set(loss) == {0.0, 0.05} and all(e["wrong"] == 0 and e["n"] == 6 for e in loss.values())
     assert loss[0.0]["lost_frames"] == 0 and loss[0.05]["complete_pct"] >= 80.0, loss
+
+    accuracy = {(r["M"], r["refine"], r["mask"]): r for r in doc["accuracy"]}
+    assert {m for m, refined, _ in accuracy if not refined} == set(range(10, 101, 10))
+    refined = accuracy[(10, True, "affine")]
+    assert refined["speed_accuracy"] > accuracy[(10, False, "affine")]["speed_accuracy"]
+    assert all(positive(r["bytes"]) and r["cost_accuracy"] <= 1.0 for r in accuracy.values())
 
     # Every child had the router's endpoint (router, responders, nodes) or the output folder
     # (the nodes' --key files) in its command line; none may outlive the bench.

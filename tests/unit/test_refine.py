@@ -312,3 +312,17 @@ def test_no_refinement_of_a_refinement_and_none_without_refine() -> None:
     only, none = plain.run_refined(ids, Digraph.ring(ids))
     assert none is None and not plain_base.refinable()
     assert all(isinstance(a, Advice) and a.refines is None for a in only.advice.values())
+
+
+def test_the_accuracy_bench_rows() -> None:
+    from nodes.bench import accuracy
+
+    rows = accuracy.measure(per_type=1, ms=(10, 100))
+    assert [(r["M"], r["refine"], r["mask"]) for r in rows] == [
+        (10, False, "affine"), (100, False, "affine"), (10, True, "affine"), (10, True, "group-permuted")
+    ]  # fmt: skip
+    plain10, plain100, refined, permuted = rows
+    assert refined["speed_accuracy"] > plain10["speed_accuracy"] and refined["cost_accuracy"] > 0.99999
+    assert refined["advised_speed_kmh"] == permuted["advised_speed_kmh"]
+    assert refined["messages"] == 2 * plain10["messages"] and refined["bytes"] > plain10["bytes"]
+    assert refined["bytes_vs_m100"] == refined["bytes"] / plain100["bytes"]
