@@ -4,6 +4,7 @@ two-round flow over the fake link in every mask mode, with the failures it must 
 from __future__ import annotations
 
 import dataclasses
+import struct
 
 import msgpack
 import numpy as np
@@ -326,3 +327,20 @@ def test_the_accuracy_bench_rows() -> None:
     assert refined["advised_speed_kmh"] == permuted["advised_speed_kmh"]
     assert refined["messages"] == 2 * plain10["messages"] and refined["bytes"] > plain10["bytes"]
     assert refined["bytes_vs_m100"] == refined["bytes"] / plain100["bytes"]
+
+
+def test_the_refinement_announce_does_not_carry_the_window() -> None:
+    fleet = _fleet(12)
+    ids = [v for v, _ in fleet]
+    link, base, parts = build(fleet, _params(MaskMode.GROUP_PERMUTED), 12)
+    first, second = link.run_refined(ids, Digraph.ring(ids))
+    assert second is not None and base.current is not None
+    a = base.current
+    (centre,) = {adv.speed_kmh for adv in first.advice.values()}
+    window = zoom(GRID, GRID.nearest_index(centre), 1.0, 10)
+    assert (a.grid_lo_kmh, a.grid_hi_kmh) == (GRID.lo_kmh, GRID.hi_kmh)
+    body = codec.encode_body(a)
+    for value in (centre, window.lo_kmh, window.hi_kmh):
+        assert struct.pack(">d", value) not in body
+    # what the members worked out is that window
+    assert {float(p.speeds[0]) for p in (parts[v]._round for v in ids)} == {window.lo_kmh}  # type: ignore[union-attr]
