@@ -15,7 +15,8 @@ Bodies (all keys required, no others allowed)::
 
     announce : r:int z:str base:str n:int lead:str md:bin(32) ro:bin(32) nc:int dummy:str|nil
                lo:float hi:float m:int ar:str fb:int mask:str a:float b:float to:float ep:int
-               cb:float
+               cb:float [rf:REFINES, only in a refinement round]
+    REFINES  : [r:int, ad:bin(32), idx:[int], span:float]   (the round it refines: refine.py)
     seat     : r:int node:str i:int out:[str] in:[str] path:[bin(32)] pl:[PLACE] mem:[str]
     PLACE    : [i:int, node:str, detail:bin(32), path:[bin(32)]]
     share    : r:int from:str to:str sealed:bin
@@ -63,6 +64,7 @@ from .messages import (
     Message,
     Nack,
     Place,
+    Refinement,
     Result,
     Seat,
     Share,
@@ -108,6 +110,10 @@ BODY_KEYS: dict[Kind, frozenset[str]] = {
     Kind.RESULT: frozenset({"r", "idx", "ad"}),
     Kind.ABORT: frozenset({"r", "why"}),
 }
+
+
+REFINE_ANNOUNCE_KEYS = BODY_KEYS[Kind.ANNOUNCE] | {"rf"}
+"""A refinement round's announce: one key more, so other announces keep their bytes."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -210,6 +216,18 @@ def _place(value: Any, what: str) -> Place:
     return place
 
 
+def _refinement(value: Any, what: str) -> Refinement:
+    if type(value) is not list or len(value) != 4:
+        raise CodecError(f"{what}: expected [round, digest, positions, span]")
+    rid, ad, idx, span = value
+    if type(rid) is not int or type(ad) is not bytes or type(idx) is not list or type(span) is not float:
+        raise CodecError(f"{what}: expected [int, bin, [int], float]")
+    if any(type(i) is not int for i in idx):
+        raise CodecError(f"{what}: expected a list of int positions")
+    rf: Refinement = _build(Refinement, what, round_id=rid, announce_digest=ad, wire_indices=tuple(idx), span=span)
+    return rf
+
+
 def _build(cls: type, what: str, **kwargs: Any) -> Any:
     try:
         return cls(**kwargs)
@@ -247,8 +265,13 @@ def decode_vector(data: bytes) -> Vector:
 # ---------------------------------------------------------------- bodies
 
 
+def _announce_keys(raw: Any) -> frozenset[str]:
+    """A refinement's announce has one key more (``rf``); every other announce keeps its bytes."""
+    return REFINE_ANNOUNCE_KEYS if type(raw) is dict and "rf" in raw else BODY_KEYS[Kind.ANNOUNCE]
+
+
 def _announce_obj(a: Announce) -> dict[str, Any]:
-    return {
+    obj: dict[str, Any] = {
         "r": a.round_id, "z": a.zone, "base": a.base, "n": a.n_members,
         "lead": a.leader, "md": a.members_digest, "ro": a.roster,
         "nc": a.n_contributors, "dummy": a.dummy,
@@ -257,6 +280,10 @@ def _announce_obj(a: Announce) -> dict[str, Any]:
         "mask": a.mask.value, "a": float(a.affine_a), "b": float(a.affine_b),
         "to": float(a.timeout_s), "ep": a.epoch, "cb": float(a.cost_bound),
     }  # fmt: skip
+    if a.refines is not None:
+        rf = a.refines
+        obj["rf"] = [rf.round_id, rf.announce_digest, list(rf.wire_indices), float(rf.span)]
+    return obj
 
 
 def _announce_from(m: dict[str, Any], what: str) -> Announce:
@@ -274,6 +301,7 @@ def _announce_from(m: dict[str, Any], what: str) -> Announce:
         affine_a=_typed(m, "a", float, what), affine_b=_typed(m, "b", float, what),
         timeout_s=_typed(m, "to", float, what), epoch=_typed(m, "ep", int, what),
         cost_bound=_typed(m, "cb", float, what),
+        refines=_refinement(m["rf"], f"{what}.rf") if "rf" in m else None,
     )  # fmt: skip
 
 
@@ -315,16 +343,15 @@ _SEALED_TYPES: dict[Kind, type] = {Kind.SHARE: Share, Kind.GROUPKEY: GroupKey, K
 def decode_body(kind: Kind, body: bytes) -> Message:
     """Decode a body of a known kind. Raises CodecError on anything malformed."""
     what = kind.value
-    m = _map(unpack_limited(body, what, BODY_LIMITS), BODY_KEYS[kind], what)
+    raw = unpack_limited(body, what, BODY_LIMITS)
+    m = _map(raw, _announce_keys(raw) if kind is Kind.ANNOUNCE else BODY_KEYS[kind], what)
     r = _typed(m, "r", int, what)
     if kind is Kind.ANNOUNCE:
         return _announce_from(m, what)
     if kind is Kind.SEAT:
         places = tuple(_place(p, f"{what}.pl") for p in _typed(m, "pl", list, what))
         an = m["an"]
-        announce = (
-            None if an is None else _announce_from(_map(an, BODY_KEYS[Kind.ANNOUNCE], f"{what}.an"), f"{what}.an")
-        )
+        announce = None if an is None else _announce_from(_map(an, _announce_keys(an), f"{what}.an"), f"{what}.an")
         return _build(  # type: ignore[no-any-return]
             Seat, what, round_id=r, node=_typed(m, "node", str, what), index=_typed(m, "i", int, what),
             out=_str_list(m, "out", what), ins=_str_list(m, "in", what), path=_digests(m["path"], f"{what}.path"),
