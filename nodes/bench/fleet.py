@@ -25,9 +25,10 @@ from typing import Any
 import numpy as np
 
 from mpccsas.experiments import PAPER_TYPES
+from nodes.bench import cpu as bench_cpu
 from nodes.bench import fanout as bench_fanout
 from nodes.bench.fanout import BenchError
-from nodes.launch.fleet import BASE_ID, Fleet, collect
+from nodes.launch.fleet import BASE_ID, DUMMY_ID, Fleet, RoundsTimeout, record_finished
 from nodes.launch.procs import ProcError
 from nodes.net import zconfig
 from nodes.net.lifecycle import open_session
@@ -38,6 +39,7 @@ from nodes.roles.observer import Observer, RoundView
 ROUND_TIMEOUT_S = 5.0
 """The zone's round deadline: generous, a round that needs it is an outlier anyway."""
 SPEED_TOLERANCE_KMH = 1e-6
+ROUTER = "router"
 
 _log = logging.getLogger("mpccsas.nodes.bench")
 
@@ -66,6 +68,12 @@ def measure_floor(endpoint: str, n: int, *, express: bool, reps: int, warmup: in
     with open_session(config) as session:
         result = bench_fanout.measure(session, endpoint, n, reps=reps, warmup=warmup, express=express)
     return {**result.to_json(), "express": express}
+
+
+def zone_id(n: int, express: bool) -> str:
+    """The zone id of the bench's fleet of N (the skeleton of that fleet uses the same: ids are
+    inside the frames, so its sizes are the same only with the same id)."""
+    return f"bench-n{n}-{'express' if express else 'batched'}"
 
 
 def zone_toml(zone_id: str, n: int, period_s: float, *, mask: str = "affine", out_degree: int = 0) -> str:
@@ -115,6 +123,7 @@ def measure_rounds(
     log_level: str = "WARNING",
     v2v_loss: float = 0.0,
     zone_text: str | None = None,
+    router_pid: int | None = None,
 ) -> dict[str, Any]:
     """Round latency of a static fleet of N vehicle processes with the publishers' express flag.
 
@@ -124,7 +133,10 @@ def measure_rounds(
     round-latency stats (``p50_ms`` ...) and ``samples_ms``, ``decide`` (stats to the base
     station's decision), ``startup_s`` (processes ready), ``wire_bytes_per_share`` (as the
     observer saw them), ``advised_speed_kmh``, ``period_s``, ``wall_s`` and ``v2v`` (the
-    nodes' radio counters: frames lost to ``v2v_loss``, nacks, resends).
+    nodes' radio counters: frames lost to ``v2v_loss``, nacks, resends) and ``cpu_per_round_us``
+    (CPU time, user + system, per measured ok round, of one vehicle process (the mean over
+    them), the base station and, with ``router_pid``, the router; read when the warm-up rounds
+    are over and when the last round is, so the idle time between rounds is in it).
     ``zone_text``: the zone TOML (default :func:`zone_toml` of N).
 
     Raises:
@@ -132,8 +144,7 @@ def measure_rounds(
     """
     workdir.mkdir(parents=True, exist_ok=True)
     config_path = workdir / "zone.toml"
-    zone_id = f"bench-n{n}-{'express' if express else 'batched'}"
-    config_path.write_text(zone_text if zone_text is not None else zone_toml(zone_id, n, period_s))
+    config_path.write_text(zone_text if zone_text is not None else zone_toml(zone_id(n, express), n, period_s))
     zone = load_zone(config_path)
     env = {EXPRESS_ENV: "1" if express else "0"}
     fleet = Fleet(zone, config_path, [endpoint], workdir, period_s, log_level, env=env, v2v_loss=v2v_loss)
@@ -146,7 +157,10 @@ def measure_rounds(
             fleet.start_services(min_members=n)
             fleet.start_vehicles(zone.vehicle_ids())
             startup_s = time.monotonic() - t0
-            records = collect(fleet, observer, rounds + warmup, timeout)
+            pids = {name: proc.pid for name, proc in fleet.procs.items() if name != DUMMY_ID}
+            if router_pid is not None:
+                pids[ROUTER] = router_pid
+            records, cpu_used = _collect_measured(fleet, observer, warmup, rounds, timeout, pids)
             fleet.stop()  # before the session closes, as `mpccsas fleet` does
     except (ProcError, TimeoutError) as exc:
         raise BenchError(f"fleet of {n}: {exc}") from exc
@@ -180,7 +194,45 @@ def measure_rounds(
         "period_s": period_s,
         "wall_s": time.monotonic() - t0,
         "v2v": dict(sorted(v2v.items())),
+        "cpu_per_round_us": {
+            "vehicle": bench_cpu.mean([v for name, v in cpu_used.items() if name not in (BASE_ID, ROUTER)]),
+            "base": cpu_used.get(BASE_ID),
+            "router": cpu_used.get(ROUTER),
+        },
     }
+
+
+def _collect_measured(
+    fleet: Fleet, observer: Observer, warmup: int, rounds: int, timeout: float, pids: dict[str, int]
+) -> tuple[list[dict[str, Any]], dict[str, float | None]]:
+    """:func:`nodes.launch.fleet.collect` for ``warmup + rounds`` ok rounds, also reading the
+    CPU time of ``pids`` when the warm-up is over and when the last round is: (the records, CPU
+    microseconds per measured ok round by name).
+
+    Raises:
+        RoundsTimeout: not enough ok rounds within ``timeout``.
+    """
+    done: dict[int, dict[str, Any]] = {}
+    deadline = time.monotonic() + timeout
+    before: dict[str, float | None] | None = None
+    ok_before = 0
+    while True:
+        ok = sum(1 for r in done.values() if r["status"] == "ok")
+        if before is None and ok >= warmup:
+            before = bench_cpu.snapshot(pids)
+            ok_before = ok
+        if ok >= warmup + rounds:
+            break
+        if time.monotonic() > deadline:
+            raise RoundsTimeout(f"only {ok} of {warmup + rounds} ok rounds within {timeout:.0f} s",
+                                [done[r] for r in sorted(done)])  # fmt: skip
+        fleet.watch()
+        observer.poll(0.05)
+        record_finished(fleet, observer, done)
+    assert before is not None  # taken at the latest when the loop's condition to end held
+    used = bench_cpu.per_round_us(before, bench_cpu.snapshot(pids), ok - ok_before)
+    last = sorted(r for r, rec in done.items() if rec["status"] == "ok")[warmup + rounds - 1]
+    return [done[r] for r in sorted(done) if r <= last], used
 
 
 def _agrees(record: dict[str, Any]) -> bool:
