@@ -65,7 +65,11 @@ def _probe(args: argparse.Namespace) -> int:
             _token = liveliness.declare_token(args.token) if args.token else None
             ready("probe-sub", key=args.key, token=args.token)
             for sample in sub:
-                _emit("sample", key=str(sample.key_expr), payload=sample.payload.to_string())
+                if args.sizes:  # binary frames: their size and first 8 bytes, not the payload
+                    data = sample.payload.to_bytes()
+                    _emit("sample", key=str(sample.key_expr), size=len(data), head=data[:8].hex())
+                else:
+                    _emit("sample", key=str(sample.key_expr), payload=sample.payload.to_string())
         elif args.action == "pub":
             pub = session.declare_publisher(args.key, congestion_control=zenoh.CongestionControl.BLOCK)
             if args.wait_token:
@@ -96,6 +100,7 @@ def _probe_parser() -> argparse.ArgumentParser:
     sub = actions.add_parser("sub", help="print every sample on KEY")
     sub.add_argument("key")
     sub.add_argument("--token", help="liveliness token to declare once subscribed")
+    sub.add_argument("--sizes", action="store_true", help="print each sample's size and first 8 bytes (hex)")
     pub = actions.add_parser("pub", help="put PAYLOAD on KEY once (BLOCK), then exit")
     pub.add_argument("key")
     pub.add_argument("payload")
