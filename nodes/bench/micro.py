@@ -4,7 +4,8 @@
   signatures) against the DP-CSAS baseline on the same fleet and ring, both timed here, both
   compared with the exact continuous optimum.
 - :func:`wire_bytes`: what one share costs on the wire, split into the vector payload and the
-  overhead of the codec and the sealing, plus the sizes of the other frames.
+  overhead of the codec and the sealing, plus the sizes of the other frames; :func:`share_bytes`
+  the same per grid size M.
 - :func:`crypto_codec`: per-operation costs of the primitives a round is made of.
 
 Times are wall clock (``time.perf_counter``) on whatever else the machine is doing; the callers
@@ -230,6 +231,22 @@ def wire_bytes(ms: Sequence[int] = (19, 100), announce_ns: Sequence[int] = (6, 1
         "ids": ["R004-1", "R005-1"],
         "round_id": 1,
     }
+
+
+SHARE_MS = (10, 20, 50, 100, 136)
+
+
+def share_bytes(ms: Sequence[int] = SHARE_MS) -> list[dict[str, Any]]:
+    """bench.json ``bytes``: per grid size M, ``share_payload`` (the vector, 8 M bytes) and
+    ``share_frame`` (the whole Share frame as the codec packs it), then the parts as in
+    :func:`wire_bytes` (same ids and round id)."""
+    rng = np.random.default_rng(SEED)
+    out = []
+    for m in ms:
+        parts = _share_parts(m, rng)
+        out.append({"M": m, "share_payload": parts["payload_bytes"], "share_frame": parts["frame_bytes"],
+                    **{k: v for k, v in parts.items() if k != "M"}})  # fmt: skip
+    return out
 
 
 # ---------------------------------------------------------------- per-operation costs

@@ -25,6 +25,51 @@ def compare(n: int, floor: dict[str, Any] | None, rnd: dict[str, Any] | None) ->
     return entry
 
 
+def _p(entry: dict[str, Any] | None, key: str) -> float | None:
+    return None if entry is None else entry[key]
+
+
+def round_latency(
+    n: int, floor: dict[str, Any] | None, skeleton: dict[str, Any] | None, rnd: dict[str, Any] | None
+) -> dict[str, Any]:
+    """One bench.json ``round_latency`` entry (ms; None where a measurement failed): the bare
+    floor, the protocol skeleton and the round side by side, ``ratio_p50`` = round / skeleton."""
+    e: dict[str, Any] = {
+        "N": n,
+        "floor_p50": _p(floor, "p50_ms"), "floor_p99": _p(floor, "p99_ms"),
+        "skeleton_p50": _p(skeleton, "p50_ms"), "skeleton_p99": _p(skeleton, "p99_ms"),
+        "round_p50": _p(rnd, "p50_ms"), "round_p99": _p(rnd, "p99_ms"),
+    }  # fmt: skip
+    both = e["skeleton_p50"] is not None and e["round_p50"] is not None
+    e["ratio_p50"] = e["round_p50"] / e["skeleton_p50"] if both else None
+    e["ratio_p99"] = e["round_p99"] / e["skeleton_p99"] if both else None
+    e["skeleton_over_floor_p50"] = (
+        e["skeleton_p50"] / e["floor_p50"] if e["skeleton_p50"] is not None and e["floor_p50"] is not None else None
+    )
+    return e
+
+
+def cpu_entry(n: int, rnd: dict[str, Any] | None, skeleton: dict[str, Any] | None) -> dict[str, Any]:
+    """One bench.json ``cpu_per_round_us`` entry: CPU (user + system) per round of one vehicle
+    process (mean over the vehicles), the base station and the router, over the measured rounds
+    of the round-latency fleet of N; the skeleton's peers and router beside them."""
+    used = rnd["cpu_per_round_us"] if rnd is not None else {}
+    sk = skeleton["cpu_per_round_us"] if skeleton is not None else {}
+    return {"N": n, "vehicle": used.get("vehicle"), "base": used.get("base"), "router": used.get("router"),
+            "skeleton_vehicle": sk.get("vehicle"), "skeleton_router": sk.get("router")}  # fmt: skip
+
+
+def mpyc_section(entries: list[dict[str, Any]], rounds: dict[int, dict[str, Any] | None]) -> list[dict[str, Any]]:
+    """Fill each ``mpyc`` entry's ``speedup`` = MPyC wall / MPC-CSAS round p50 at the same N
+    (``round_p50_ms`` beside it; None where either is missing)."""
+    for e in entries:
+        rnd = rounds.get(e["N"])
+        e["round_p50_ms"] = None if rnd is None else rnd["p50_ms"]
+        wall = e.get("wall_s")
+        e["speedup"] = wall / (e["round_p50_ms"] / 1e3) if wall is not None and e["round_p50_ms"] else None
+    return entries
+
+
 def fanout_section(entries: list[dict[str, Any]], express: bool) -> dict[str, Any]:
     ratios = [e["within_2x"] for e in entries if "within_2x" in e]
     case1 = next((e["round"] for e in entries if e["n"] == CASE1_N and e["round"] is not None), None)
@@ -133,9 +178,9 @@ def _bytes_and_ops(doc: dict[str, Any]) -> Table:
     t = Table(title="share frame bytes and per-operation costs")
     t.add_column("item")
     t.add_column("value", justify="right")
-    for s in doc["bytes"]["share"]:
+    for s in doc["bytes"]:
         t.add_row(f"share M={s['M']}: payload + overhead = frame",
-                  f"{s['payload_bytes']} + {s['overhead_bytes']} = {s['frame_bytes']} B")  # fmt: skip
+                  f"{s['share_payload']} + {s['overhead_bytes']} = {s['share_frame']} B")  # fmt: skip
     ops = doc["crypto_codec"]["ops"]
     for name in KEY_OPS:
         t.add_row(name, f"{ops[name]['us']:.1f} us")
@@ -144,8 +189,44 @@ def _bytes_and_ops(doc: dict[str, Any]) -> Table:
     return t
 
 
+def _round_latency(doc: dict[str, Any]) -> Table:
+    t = Table(title="round latency: bare floor, protocol skeleton, round (ms)")
+    for col in ("N", "floor p50", "floor p99", "skeleton p50", "skeleton p99", "round p50", "round p99",
+                "round/skeleton p50"):  # fmt: skip
+        t.add_column(col, justify="right")
+
+    def ms(x: float | None) -> str:
+        return "-" if x is None else f"{x:.2f}"
+
+    for e in doc["round_latency"]:
+        t.add_row(str(e["N"]), ms(e["floor_p50"]), ms(e["floor_p99"]), ms(e["skeleton_p50"]), ms(e["skeleton_p99"]),
+                  ms(e["round_p50"]), ms(e["round_p99"]), ms(e["ratio_p50"]))  # fmt: skip
+    return t
+
+
+def _us(x: float | None) -> str:
+    return "-" if x is None else f"{x:.0f} us"
+
+
 def summary(doc: dict[str, Any]) -> None:
     """Print the summary tables of whatever sections ``doc`` holds."""
+    if doc.get("round_latency"):
+        console.print(_round_latency(doc))
+    for e in doc.get("cpu_per_round_us") or []:
+        console.print(f"cpu per round N={e['N']}: vehicle {_us(e['vehicle'])}, base {_us(e['base'])}, "
+                      f"router {_us(e['router'])}; skeleton vehicle {_us(e['skeleton_vehicle'])}, "
+                      f"router {_us(e['skeleton_router'])}")  # fmt: skip
+    for e in doc.get("mpyc") or []:
+        if e.get("wall_s") is None:
+            console.print(f"mpyc N={e['N']}: skipped ({e.get('skipped', 'failed')})")
+            continue
+        speedup = "-" if e["speedup"] is None else f"{e['speedup']:.0f}x"
+        round_ms = e["round_p50_ms"] or float("nan")
+        console.print(f"mpyc N={e['N']}: {e['wall_s']:.3f} s per advice (correct: {e['correct']}), "
+                      f"MPC-CSAS round p50 {round_ms:.1f} ms: MPyC/MPC-CSAS {speedup}")  # fmt: skip
+    if doc.get("bytes"):
+        console.print("share bytes (payload / frame): " + ", ".join(
+            f"M={b['M']} {b['share_payload']}/{b['share_frame']}" for b in doc["bytes"]))  # fmt: skip
     console.print(_fanout(doc))
     holds = doc["fanout_vs_round"]["holds"]
     console.print(

@@ -50,7 +50,10 @@ from nodes.bench import faults as bench_faults
 from nodes.bench import fleet as bench_fleet
 from nodes.bench import loss as bench_loss
 from nodes.bench import micro as bench_micro
+from nodes.bench import mpyc_bench as bench_mpyc
+from nodes.bench import plots as bench_plots
 from nodes.bench import report as bench_report
+from nodes.bench import skeleton as bench_skeleton
 from nodes.bench import soak as bench_soak
 from nodes.bench.fanout import BenchError
 from nodes.launch.procs import REPO_ROOT, ProcError, RouterStartError, embedded_router
@@ -74,6 +77,7 @@ class Settings:
     ns: tuple[int, ...]
     express_ns: tuple[int, ...]
     mpc_ns: tuple[int, ...]
+    mpyc_ns: tuple[int, ...]
     rounds: int
     warmup_rounds: int
     period_s: float | None
@@ -98,9 +102,10 @@ class Settings:
 
 # name: (default, quick default)
 _DEFAULTS: dict[str, tuple[Any, Any]] = {
-    "n": ((6, 50, 120), (6,)),
+    "n": ((6, 50, 120), (6, 20)),
     "express_n": ((6, 50), (6,)),
     "mpc_n": ((6, 120), (6,)),
+    "mpyc_n": ((3, 6, 10, 40), (3, 6)),
     "rounds": (30, 10),
     "warmup_rounds": (3, 2),
     "period": (None, None),
@@ -121,10 +126,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The bench's options; unset ones take the full or the ``--quick`` default (see resolve)."""
     d = {k: " ".join(map(str, v[0])) if isinstance(v[0], tuple) else v[0] for k, v in _DEFAULTS.items()}
     parser.add_argument("--out", type=Path, default=Path("out/bench"), help="output folder (default out/bench)")
-    parser.add_argument("--quick", action="store_true", help="a ~30 s smoke run: N=6 only, few repetitions")
-    parser.add_argument("--n", type=int, nargs="+", help=f"fleet sizes for floor vs round ({d['n']})")
+    parser.add_argument("--quick", action="store_true", help="a ~1 min smoke run: N=6 and 20, few repetitions")
+    parser.add_argument("--n", type=int, nargs="+", help=f"fleet sizes for floor, skeleton and round ({d['n']})")
     parser.add_argument("--express-n", type=int, nargs="+", help=f"fleet sizes for express on/off ({d['express_n']})")
     parser.add_argument("--mpc-n", type=int, nargs="+", help=f"fleet sizes for MPC vs DP-CSAS ({d['mpc_n']})")
+    parser.add_argument("--mpyc-n", type=int, nargs="+", help=f"party counts for MPyC ({d['mpyc_n']})")
     parser.add_argument("--rounds", type=int, help=f"measured protocol rounds per fleet ({d['rounds']})")
     parser.add_argument("--warmup-rounds", type=int, help=f"unmeasured first rounds per fleet ({d['warmup_rounds']})")
     parser.add_argument(
@@ -172,7 +178,7 @@ def resolve(args: argparse.Namespace) -> Settings:
     """Apply the quick or full defaults to unset options and validate them (ConfigError)."""
     pick = 1 if args.quick else 0
     v = {k: getattr(args, k) if getattr(args, k) is not None else d[pick] for k, d in _DEFAULTS.items()}
-    for key in ("n", "express_n", "mpc_n", "scale_n"):
+    for key in ("n", "express_n", "mpc_n", "scale_n", "mpyc_n"):
         if any(x < 2 for x in v[key]):
             raise ConfigError(f"--{key.replace('_', '-')}: fleet sizes must be >= 2, got {v[key]}")
     for key in ("rounds", "floor_reps", "mpc_rounds", "op_repeats", "express_reps"):
@@ -191,6 +197,7 @@ def resolve(args: argparse.Namespace) -> Settings:
         raise ConfigError("--loss-n must be >= 3 (the vehicles' policy), --loss-rounds >= 1, --loss-p in [0, 1)")
     return Settings(
         out=args.out, ns=tuple(v["n"]), express_ns=tuple(v["express_n"]), mpc_ns=tuple(v["mpc_n"]),
+        mpyc_ns=tuple(v["mpyc_n"]),
         rounds=v["rounds"], warmup_rounds=v["warmup_rounds"], period_s=v["period"], express_reps=v["express_reps"],
         floor_reps=v["floor_reps"], floor_warmup=v["floor_warmup"], mpc_rounds=v["mpc_rounds"],
         op_repeats=v["op_repeats"], quick=args.quick, log_level=args.log_level, faults=v["faults"],
@@ -218,6 +225,7 @@ def host_info() -> dict[str, Any]:
         "numpy": version("numpy"),
         "pynacl": version("pynacl"),
         "msgpack": version("msgpack"),
+        "mpyc": bench_mpyc.version(),
         "load_avg_start": list(os.getloadavg()),
         "timestamp": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
     }
@@ -245,26 +253,66 @@ class _Run:
             self.errors.append({"what": what, "error": str(exc)})
             return None
 
-    def rounds(self, endpoint: str, n: int, express: bool) -> dict[str, Any] | None:
+    def rounds(self, endpoint: str, n: int, express: bool, router_pid: int | None = None) -> dict[str, Any] | None:
         s = self.s
-        period = s.period_s if s.period_s is not None else max(PERIOD_MIN_S, PERIOD_PER_VEHICLE_S * n)
+        period = self.period(n)
         self.step(f"fleet of {n} vehicle processes, express {'on' if express else 'off'}, a round every {period:g} s")
         self.fleets += 1
         workdir = self.work / f"fleet-{self.fleets}-n{n}-{'on' if express else 'off'}"
         measure = functools.partial(
             bench_fleet.measure_rounds, endpoint, n, express=express, rounds=s.rounds, warmup=s.warmup_rounds,
-            period_s=period, workdir=workdir, log_level=s.log_level,
+            period_s=period, workdir=workdir, log_level=s.log_level, router_pid=router_pid,
         )  # fmt: skip
         got = self.attempt(f"round n={n} express={express}", measure)
         if got is not None:
             self.step(f"  round p50 {got['p50_ms']:.2f} ms, p99 {got['p99_ms']:.2f} ms ({got['rounds']} rounds)")
         return got
 
-    def networked(self, endpoint: str) -> tuple[dict[str, Any], dict[str, Any]]:
-        """The ``fanout_vs_round`` and ``express`` sections, N by N."""
+    def period(self, n: int) -> float:
+        return self.s.period_s if self.s.period_s is not None else max(PERIOD_MIN_S, PERIOD_PER_VEHICLE_S * n)
+
+    def skeleton(self, endpoint: str, n: int, express: bool, router_pid: int) -> dict[str, Any] | None:
+        """The protocol skeleton of the round fleet of N: the same zone (ids, grid, graph), rounds
+        and period."""
+        s = self.s
+        period = self.period(n)
+        self.step(f"protocol skeleton, {n} peer processes, a round every {period:g} s")
+        self.fleets += 1
+        measure = functools.partial(
+            bench_skeleton.measure, endpoint, bench_fleet.zone_toml(bench_fleet.zone_id(n, express), n, period),
+            express=express, rounds=s.rounds, warmup=s.warmup_rounds, period_s=period,
+            workdir=self.work / f"skeleton-{self.fleets}-n{n}", router_pid=router_pid,
+        )  # fmt: skip
+        got = self.attempt(f"skeleton n={n}", measure)
+        if got is not None:
+            self.step(f"  skeleton p50 {got['p50_ms']:.2f} ms, p99 {got['p99_ms']:.2f} ms ({got['rounds']} rounds)")
+        return got
+
+    def mpyc(self, rounds: dict[int, dict[str, Any] | None]) -> list[dict[str, Any]]:
+        """The ``mpyc`` section: one secure advice per N, against the round p50 at that N."""
+        why = bench_mpyc.unavailable()
+        if why is not None:
+            self.step(f"mpyc skipped: {why}")
+            return [bench_mpyc.skipped(n, why) for n in self.s.mpyc_ns]
+        entries = []
+        for n in self.s.mpyc_ns:
+            self.step(f"MPyC: secure sum and arg-min, {n} party processes, M={bench_mpyc.M}")
+            with console.status(f"MPyC N={n}"):
+                measure = functools.partial(bench_mpyc.measure, n, self.work / f"mpyc-{n}")
+                got = self.attempt(f"mpyc n={n}", measure)
+            entries.append(got if got is not None else bench_mpyc.skipped(n, "failed: see errors"))
+        return bench_report.mpyc_section(entries, rounds)
+
+    def networked(self, endpoint: str, router_pid: int) -> tuple[dict[str, Any], dict[int, dict[str, Any] | None]]:
+        """The ``fanout_vs_round``, ``express``, ``round_latency`` and ``cpu_per_round_us``
+        sections, N by N (floor, skeleton, round side by side), and the round of every N that
+        ``mpyc`` compares with (a fleet of its own where round_latency has none)."""
         s = self.s
         default = express_from_env()
         entries: list[dict[str, Any]] = []
+        latency: list[dict[str, Any]] = []
+        cpu_used: list[dict[str, Any]] = []
+        by_n: dict[int, dict[str, Any] | None] = {}
         arms: dict[int, dict[bool, list[dict[str, Any]]]] = {}
         for n in dict.fromkeys([*s.ns, *s.express_ns]):
             runs: dict[bool, list[dict[str, Any]]] = {True: [], False: []}
@@ -281,8 +329,12 @@ class _Run:
                     floor = self.attempt(f"floor n={n}", measure)
                 if floor is not None:
                     self.step(f"  floor p50 {floor['p50_ms']:.2f} ms, p99 {floor['p99_ms']:.2f} ms")
-                main = self.rounds(endpoint, n, default)
+                skeleton = self.skeleton(endpoint, n, default, router_pid)
+                main = self.rounds(endpoint, n, default, router_pid)
+                by_n[n] = main
                 entries.append(bench_report.compare(n, floor, main))
+                latency.append(bench_report.round_latency(n, floor, skeleton, main))
+                cpu_used.append(bench_report.cpu_entry(n, main, skeleton))
                 runs[default] += [main] if main is not None else []
                 plan = plan[1:]  # the round just measured is the express section's first fleet
             if n in s.express_ns:
@@ -290,8 +342,17 @@ class _Run:
                     got = self.rounds(endpoint, n, express)
                     runs[express] += [got] if got is not None else []
                 arms[n] = runs
-        fanout = bench_report.fanout_section(entries, default)
-        return fanout, bench_report.express_section(arms, default, s.express_reps)
+        if bench_mpyc.unavailable() is None:
+            for n in s.mpyc_ns:
+                if n not in by_n:
+                    by_n[n] = self.rounds(endpoint, n, default, router_pid)
+        sections = {
+            "fanout_vs_round": bench_report.fanout_section(entries, default),
+            "express": bench_report.express_section(arms, default, s.express_reps),
+            "round_latency": latency,
+            "cpu_per_round_us": cpu_used,
+        }
+        return sections, by_n
 
 
 def run(args: argparse.Namespace) -> int:
@@ -309,9 +370,10 @@ def run(args: argparse.Namespace) -> int:
         run_.step(f"starting a router (work folder {run_.work})")
         if settings.soak:
             return _soak(run_, doc)
-        with embedded_router(run_.work) as (endpoint, _router):
+        with embedded_router(run_.work) as (endpoint, router):
             doc["router_endpoint"] = endpoint
-            doc["fanout_vs_round"], doc["express"] = run_.networked(endpoint)
+            sections, rounds_by_n = run_.networked(endpoint, router.pid)
+            doc.update(sections)
             s = settings
             doc["loss"] = bench_loss.measure(
                 endpoint, s.loss_n, s.loss_ps, rounds=s.loss_rounds, period_s=max(PERIOD_MIN_S, 0.01 * s.loss_n),
@@ -329,9 +391,11 @@ def run(args: argparse.Namespace) -> int:
             scaled = functools.partial(bench_micro.scale, settings.scale_ns, progress=status.update)
             doc["scale"] = run_.attempt("scale", scaled)
         run_.step("bytes on the wire, per-operation costs")
-        doc["bytes"] = bench_micro.wire_bytes()
+        doc["bytes"] = bench_micro.share_bytes()
+        doc["wire_bytes"] = bench_micro.wire_bytes()
         with console.status("per-operation costs"):
             doc["crypto_codec"] = bench_micro.crypto_codec(announce_ns=settings.ns, repeats=settings.op_repeats)
+        doc["mpyc"] = run_.mpyc(rounds_by_n)
         if settings.faults:
             run_.step("faults: router restart, base station restart, a vehicle cut off (case 1)")
             with console.status("faults"):
@@ -351,6 +415,7 @@ def run(args: argparse.Namespace) -> int:
     doc["host"]["load_avg_end"] = list(os.getloadavg())
     doc["errors"] = run_.errors
     doc["wall_s"] = time.monotonic() - run_.t0
+    doc["plots"] = bench_plots.write(doc, settings.out)
     write_json(settings.out / "bench.json", doc)
     if not run_.errors:
         shutil.rmtree(run_.work, ignore_errors=True)  # keys and logs of the fleets; kept on failure
@@ -388,6 +453,7 @@ def _soak(run_: _Run, doc: dict[str, Any]) -> int:
 def _config(s: Settings) -> dict[str, Any]:
     return {
         "quick": s.quick, "ns": list(s.ns), "express_ns": list(s.express_ns), "mpc_ns": list(s.mpc_ns),
+        "mpyc_ns": list(s.mpyc_ns),
         "rounds": s.rounds, "warmup_rounds": s.warmup_rounds, "express_reps": s.express_reps,
         "period_s": s.period_s if s.period_s is not None else f"max({PERIOD_MIN_S}, {PERIOD_PER_VEHICLE_S} x N)",
         "floor_reps": s.floor_reps, "floor_warmup": s.floor_warmup, "mpc_rounds": s.mpc_rounds,

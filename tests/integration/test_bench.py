@@ -18,8 +18,10 @@ from tests.integration.procs import ProcSet, python_argv
 
 pytestmark = pytest.mark.integration
 
-BENCH_EXIT_S = 240.0
-SECTIONS = ("fanout_vs_round", "express", "mpc_vs_dpcsas", "bytes", "crypto_codec", "host", "scale", "loss")
+BENCH_EXIT_S = 360.0  # a hang guard (quick takes ~1 min alone, 3 on a machine shared with test suites)
+SECTIONS = ("fanout_vs_round", "express", "mpc_vs_dpcsas", "bytes", "wire_bytes", "crypto_codec", "host", "scale",
+            "loss", "round_latency", "cpu_per_round_us", "mpyc", "plots")  # fmt: skip
+QUICK_NS = {6, 20}
 
 
 def live_pids_mentioning(text: str) -> list[int]:
@@ -52,13 +54,33 @@ def test_quick_bench_writes_every_section_and_leaves_no_process(procs: ProcSet, 
     assert set(SECTIONS) <= set(doc), sorted(doc)
     assert doc["errors"] == []
 
-    (entry,) = doc["fanout_vs_round"]["results"]
-    assert entry["n"] == 6
-    for key in ("p50_ms", "p99_ms"):
-        assert positive(entry["floor"][key]) and positive(entry["round"][key])
-    assert positive(entry["ratio_p50"])
-    assert entry["round"]["wrong_rounds"] == 0 and positive(entry["round"]["rounds"])
+    entries = {e["n"]: e for e in doc["fanout_vs_round"]["results"]}
+    assert set(entries) == QUICK_NS
+    for entry in entries.values():
+        for key in ("p50_ms", "p99_ms"):
+            assert positive(entry["floor"][key]) and positive(entry["round"][key])
+        assert positive(entry["ratio_p50"])
+        assert entry["round"]["wrong_rounds"] == 0 and positive(entry["round"]["rounds"])
     assert isinstance(doc["fanout_vs_round"]["holds"]["case1_round_p50_within_3ms"], bool)
+
+    # floor, skeleton and round side by side; the ratio is round over skeleton
+    latency = {e["N"]: e for e in doc["round_latency"]}
+    assert set(latency) == QUICK_NS
+    for e in latency.values():
+        for key in ("floor_p50", "floor_p99", "skeleton_p50", "skeleton_p99", "round_p50", "round_p99"):
+            assert positive(e[key]), (key, e)
+        assert e["ratio_p50"] == e["round_p50"] / e["skeleton_p50"]
+        assert e["round_p50"] == entries[e["N"]]["round"]["p50_ms"]
+    cpu = {e["N"]: e for e in doc["cpu_per_round_us"]}
+    assert set(cpu) == QUICK_NS
+    assert all(positive(e[k]) for e in cpu.values() for k in ("vehicle", "base", "router", "skeleton_vehicle"))
+    mpyc = {e["N"]: e for e in doc["mpyc"]}
+    assert set(mpyc) == {3, 6}
+    assert all(e["correct"] is True and positive(e["wall_s"]) and positive(e["speedup"]) for e in mpyc.values()), mpyc
+    assert [b["M"] for b in doc["bytes"]] == [10, 20, 50, 100, 136]
+    assert all(b["share_payload"] == 8 * b["M"] and b["share_frame"] > b["share_payload"] for b in doc["bytes"])
+    assert set(doc["plots"]) == {"latency_vs_n.png", "time_to_advice.png"}
+    assert all((out / name).stat().st_size > 0 for name in doc["plots"])
 
     (express,) = doc["express"]["results"]
     assert positive(express["on"]["p50_ms"]) and positive(express["off"]["p50_ms"])
@@ -71,7 +93,7 @@ def test_quick_bench_writes_every_section_and_leaves_no_process(procs: ProcSet, 
     assert all(positive(r["iterations"]) and positive(r["wall_s"]) for r in case["dpcsas"])
     assert all(positive(x) for x in case["time_ratio_dpcsas_over_mpc"].values())
 
-    shares = {s["M"]: s for s in doc["bytes"]["share"]}
+    shares = {s["M"]: s for s in doc["wire_bytes"]["share"]}
     assert shares[19]["payload_bytes"] == 152  # the paper's figure: 19 uint64 values
     assert all(positive(s["overhead_bytes"]) and s["frame_bytes"] > s["payload_bytes"] for s in shares.values())
     assert all(positive(op["us"]) for op in doc["crypto_codec"]["ops"].values())
