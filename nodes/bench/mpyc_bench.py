@@ -10,7 +10,7 @@ the bench fleet's Table I vehicles (:func:`nodes.bench.micro.paper_vehicles`) on
 length that the round's public ``cost_bound`` needs for N parties (what
 :func:`mpccsas.ring.check_capacity` proves for the ring). PRSS (pseudorandom secret sharing)
 is off: it costs C(N, t) PRF evaluations per random share (infeasible at N=40) and, measured
-here, it was slower at every N from 3 up.
+here, it was 2.7-5.7x slower at 3, 6 and 10 parties.
 
 What is timed (``wall_s``): from the moment every party is connected to every other one (the
 latest ``t_connected``, after :meth:`mpc.start`) to the moment every party holds the opened

@@ -1,17 +1,33 @@
 """`mpccsas bench [--out DIR]`: the benchmarks; writes DIR/bench.json and prints a summary.
 
 Everything it needs it starts itself (an embedded router on a free loopback port, fan-out
-responders, fleets of vehicle processes) and it stops every process it started, also on an
+responders, skeleton peers, fleets of vehicle processes, MPyC parties) and it stops every process it started, also on an
 error or Ctrl-C. The machines are shared and noisy, so figures that are compared are measured
 side by side in the same run and compared as ratios; nothing here asserts a timing.
 
-Order of the networked part, for each N: the bare fan-out floor, then the round latency of a
+Order of the networked part, for each N: the bare fan-out floor, the protocol skeleton of the
+fleet of N (nodes.bench.skeleton: the same zone, rounds and period), then the round latency of a
 fleet of N with the nodes' default express setting (``MPCCSAS_ZENOH_EXPRESS``, on when unset),
 then, for the express comparison, a fleet with the other setting (with ``--express-reps R``,
-R fleets per setting in alternating order: default, other, other, default, ...). The
-in-process sections run after the router is stopped.
+R fleets per setting in alternating order: default, other, other, default, ...); then a round
+fleet for each ``--mpyc-n`` that has none yet. The in-process sections and MPyC run after the
+router is stopped.
 
 bench.json keys:
+
+- ``round_latency``: per N ``{N, floor_p50, floor_p99, skeleton_p50, skeleton_p99, round_p50,
+  round_p99, ratio_p50}`` in ms, ``ratio_p50`` = round / skeleton (also ``ratio_p99`` and
+  ``skeleton_over_floor_p50``); None where a measurement failed.
+- ``cpu_per_round_us``: per N ``{N, vehicle, base, router}``: CPU (user + system) per round of
+  one vehicle process (the mean over them), the base station and the router over the measured
+  rounds of that round fleet; ``skeleton_vehicle`` and ``skeleton_router`` the same for the
+  skeleton (see nodes.bench.cpu).
+- ``mpyc``: per ``--mpyc-n`` ``{N, wall_s, speedup, correct, ...}`` (nodes.bench.mpyc_bench),
+  ``speedup`` = MPyC wall / MPC-CSAS round p50 at that N (``round_p50_ms``); without mpyc
+  installed each entry has ``skipped`` (why) and None figures.
+- ``bytes``: per M in 10, 20, 50, 100, 136 ``{M, share_payload, share_frame, ...}`` (the codec's
+  Share frame); ``wire_bytes`` the M=19/100 breakdown and the announce sizes (nodes.bench.micro).
+- ``plots``: the PNGs written next to bench.json (nodes.bench.plots).
 
 - ``fanout_vs_round``: per N the ``floor`` (nodes.bench.fanout), the ``round`` (nodes.bench.fleet)
   and ``ratio_p50`` = round p50 / floor p50 (also ``ratio_p99``); ``target`` and ``holds``: is the
@@ -19,7 +35,7 @@ bench.json keys:
 - ``express``: per N the round with publishers' express ``on`` and ``off`` (stats over all the
   rounds of that setting's fleets, and each fleet's figures), ``off_over_on_p50`` and which is
   ``faster``. The ``on`` (default) arm's first fleet is the round of ``fanout_vs_round``.
-- ``mpc_vs_dpcsas``, ``bytes``, ``crypto_codec``: see nodes.bench.micro. ``mpc_vs_dpcsas`` also
+- ``mpc_vs_dpcsas``, ``crypto_codec``: see nodes.bench.micro. ``mpc_vs_dpcsas`` also
   gets ``dpcsas_network_estimate_s`` per N where the floor was measured: iterations x floor p50,
   since every DP-CSAS iteration needs at least one broadcast and gather.
 - ``faults`` (``--faults``; on by default, off with ``--quick``): seconds to the first ok round
