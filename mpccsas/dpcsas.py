@@ -127,6 +127,7 @@ def run_dpcsas(
     tol: float = 1e-3,
     max_iter: int = 100_000,
     history_stride: int = 1,
+    band: tuple[float, float] | None = None,
 ) -> DpcsasResult:
     """Run DP-CSAS for vehicle ``i`` with cost ``models[i]`` on the graph ``adjacency``.
 
@@ -136,7 +137,9 @@ def run_dpcsas(
     are only defined there (the polynomial ``a / s`` term has a pole at 0) and an early step from
     a steep region could otherwise leave the range. Stopping is defined in :class:`DpcsasResult`;
     note the step test only bounds ``|F'|`` by about ``tol / mu``, so a small ``mu`` needs a small
-    ``tol`` for an accurate speed.
+    ``tol`` for an accurate speed. ``band = (target, width)`` replaces that test: the run stops,
+    converged, at the first ``k`` at which every ``|s_i(k) - target| <= width`` (the networked
+    benchmark's judge, :class:`mpccsas.dpcsas_machines.Judge`).
 
     Raises :class:`CostModelError` naming the first non-differentiable model, and
     :class:`ConfigError` for a bad ``mu``/``mu_fraction``/``tol``/``max_iter``/``s0``/interval or
@@ -156,6 +159,8 @@ def run_dpcsas(
         raise ConfigError(f"tol: must be > 0, got {tol}")
     if max_iter < 1 or history_stride < 1:
         raise ConfigError("max_iter and history_stride: must be >= 1")
+    if band is not None and not (all(math.isfinite(x) for x in band) and band[1] > 0.0):
+        raise ConfigError(f"band: need a finite target and a width > 0, got {band}")
 
     bound = mu_bound(models, lo, hi)
     if mu is None:
@@ -187,7 +192,11 @@ def run_dpcsas(
         s = nxt
         if k % history_stride == 0:
             history.append(float(s.mean()))
-        if step < tol and float(s.max() - s.min()) < tol:
+        if band is not None:
+            if float(np.abs(s - band[0]).max()) <= band[1]:
+                converged = True
+                break
+        elif step < tol and float(s.max() - s.min()) < tol:
             converged = True
             break
     if k % history_stride != 0:
