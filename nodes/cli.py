@@ -26,6 +26,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "vehicle": ("roles.vehicle", "run a vehicle node"),
     "dummy": ("roles.dummy", "run the dummy-vehicle node"),
     "bridge": ("sumo.bridge", "run the SUMO bridge node"),
+    "dpcsas-base": ("roles.dpcsas_base", "run the base station of the DP-CSAS baseline"),
+    "dpcsas-vehicle": ("roles.dpcsas_vehicle", "run a vehicle of the DP-CSAS baseline"),
     "keys": ("launch.keys_cmd", "provision key files for a fleet (CA, base, dummy, vehicles) into a folder"),
 }
 

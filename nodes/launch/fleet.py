@@ -74,6 +74,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="the base station and every vehicle write what they accept to OUT/transcripts/<id>.jsonl",
     )
+    # --method dpcsas: the DP-CSAS baseline's processes instead (nodes/launch/dpcsas_fleet.py)
+    parser.add_argument("--method", choices=("mpc", "dpcsas"), default="mpc",
+                        help="mpc (default): MPC-CSAS rounds; dpcsas: the DP-CSAS baseline, iterations until "
+                        "every vehicle is within --band-kmh of the optimum")  # fmt: skip
+    from nodes.launch import dpcsas_fleet
+
+    dpcsas_fleet.add_arguments(parser)
 
 
 @dataclass
@@ -134,6 +141,12 @@ class Fleet:
         self.procs[name] = proc
         self.argvs[name] = argv
         return proc
+
+    def start_node(self, name: str, command: str, key: Path, args: list[str]) -> Proc:
+        """Start ``mpccsas <command>`` as node ``name`` with its key, this fleet's endpoints and
+        log level, and ``args`` (log ``logs/<name>.log``); not waited for. For node kinds this
+        class has no method of its own (the DP-CSAS baseline's)."""
+        return self._spawn(name, [command, *self._common(key), *args])
 
     def restart(self, name: str) -> Proc:
         """SIGKILL one of this fleet's processes (a crash) and start it again with the same
@@ -359,6 +372,10 @@ class RoundsTimeout(TimeoutError):
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.method == "dpcsas":
+        from nodes.launch import dpcsas_fleet
+
+        return dpcsas_fleet.run(args)
     log = lifecycle.setup_logging(args.log_level, node="fleet")
     zone = load_zone(args.config)
     if not zone.fleet:
@@ -416,7 +433,7 @@ def run(args: argparse.Namespace) -> int:
     for counts in by_node.values():
         rejected.update(counts)
     result = {
-        "config": str(args.config), "zone": zone.zone, "period_s": period,
+        "method": "mpc", "config": str(args.config), "zone": zone.zone, "period_s": period,
         "processes": dict(fleet.started_counts), "rounds": records,
         "observer_rejected": dict(observer.rejected), "wall_s": time.monotonic() - t0,
         "rejected": dict(sorted(rejected.items())), "rejected_by_node": by_node, "alive_at_end": alive,

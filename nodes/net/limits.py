@@ -28,6 +28,7 @@ FRAME_LIMITS: dict[str, int] = {
     "aggregate": MAX_VECTOR_BYTES + 4 * _KIB,
     "groupkey": 4 * _KIB,  # 32 sealed bytes, a binding header and an envelope
     "nack": 4 * _KIB,  # a sealed binding header and an envelope
+    "dpcsas": 512,  # = mpccsas.dpcsas_wire.MAX_DP_FRAME: the DP-CSAS baseline's plain frames
     # signed reports (nodes/net/reports.py)
     "graph": 2 * _MIB,
     "positions": 2 * _MIB,

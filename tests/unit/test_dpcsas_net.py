@@ -279,3 +279,9 @@ def test_run_dpcsas_band_is_validated_and_stops_at_the_first_k_in_it() -> None:
     k, _ = reference()
     before = run_dpcsas(MODELS, RING.adjacency().T, s0=S0, lo=LO, hi=HI, mu=MU, max_iter=k - 1)
     assert np.abs(np.asarray(before.speeds) - OPT).max() > BAND  # one update earlier, still out of it
+
+
+def test_the_nodes_frame_limit_is_the_codecs() -> None:
+    from nodes.net import limits
+
+    assert limits.FRAME_LIMITS["dpcsas"] == wire.MAX_DP_FRAME
