@@ -281,6 +281,8 @@ class DpBaseMachine:
         self._in_band = 0
         self._started = self._iter_started = 0.0
         self._iter_ms: list[float] = []
+        self._finished: dict[int, int] = {}
+        """Recent runs that ended -> the iteration they ended at (its derivatives may be in flight)."""
 
     @property
     def running(self) -> bool:
@@ -308,8 +310,8 @@ class DpBaseMachine:
             raise RemoteProtocolError("not_member", round_id=message.run, sender=sender, phase=phase)
         if self.run is None or message.run > self.run:
             raise RemoteProtocolError("ahead", round_id=message.run, sender=sender, phase=phase)
-        if self.stopped is not None and message.run == self.run and message.k == self.k:
-            return []  # in flight when a cap stopped the run
+        if self._finished.get(message.run) == message.k:
+            return []  # in flight when a cap stopped the run (the next one may have started since)
         if message.run < self.run or self.stopped is not None or message.k < self.k:
             raise RemoteProtocolError("stale", round_id=message.run, sender=sender, phase=phase)
         if message.k > self.k:
@@ -357,6 +359,9 @@ class DpBaseMachine:
 
     def _stop(self, now: float, converged: bool, reason: str) -> DpStop:
         assert self.run is not None
+        self._finished[self.run] = self.k
+        while len(self._finished) > KEEP_FINISHED:
+            del self._finished[min(self._finished)]
         ms = np.asarray(self._iter_ms or [0.0], dtype=np.float64)
         self.stopped = DpStop(
             self.run, self.k, converged, reason, float(now - self._started), self.grads, self.derivs,

@@ -94,8 +94,13 @@ def test_wall_cap_and_stall_stop_a_run_through_tick() -> None:
             b.handle(DpDeriv(2, k, v, 1.0, False), now=200.0 + 1.6 * (k + 1))
     (stop,) = b.tick(205.0)
     assert isinstance(stop, DpStop) and stop.reason == "wall cap" and stop.k == 3 and stop.wall_s == 5.0
-    # What was in flight when a cap stopped the run is dropped without a word.
+    # What was in flight when a cap stopped the run is dropped without a word, also once the
+    # next run has started; anything else of a finished run is stale.
     assert b.handle(DpDeriv(2, 3, IDS[0], 1.0, False), now=205.1) == []
+    b.start(3, MU, now=206.0)
+    assert b.handle(DpDeriv(2, 3, IDS[1], 1.0, False), now=206.1) == []
+    with pytest.raises(RemoteProtocolError, match="stale"):
+        b.handle(DpDeriv(2, 2, IDS[1], 1.0, False), now=206.1)
 
 
 def test_a_second_run_restarts_every_vehicle_from_its_own_s0() -> None:
