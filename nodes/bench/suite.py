@@ -22,6 +22,8 @@ bench.json keys:
 - ``mpc_vs_dpcsas``, ``bytes``, ``crypto_codec``: see nodes.bench.micro. ``mpc_vs_dpcsas`` also
   gets ``dpcsas_network_estimate_s`` per N where the floor was measured: iterations x floor p50,
   since every DP-CSAS iteration needs at least one broadcast and gather.
+- ``dpcsas``: the DP-CSAS baseline as real processes, per N and step size, and its ``speedup``
+  over one MPC-CSAS round at N=6: see nodes.bench.dpcsas_net.
 - ``faults`` (``--faults``; on by default, off with ``--quick``): seconds to the first ok round
   after a router restart (``router_restart_s``), a base station restart (``base_restart_s``),
   and a vehicle cut off by the network (``partition_excluded_s``; None and ``partition_skipped``
@@ -46,6 +48,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from mpccsas.errors import ConfigError, MpccsasError
+from nodes.bench import dpcsas_net as bench_dpcsas
 from nodes.bench import faults as bench_faults
 from nodes.bench import fleet as bench_fleet
 from nodes.bench import loss as bench_loss
@@ -166,6 +169,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="measure recovery from a router restart, a base restart and a cut link (~1 min; default: on, "
         "off with --quick)",
     )
+    bench_dpcsas.add_arguments(parser)  # the dpcsas section's options (nodes/bench/dpcsas_net.py)
 
 
 def resolve(args: argparse.Namespace) -> Settings:
@@ -302,6 +306,7 @@ def run(args: argparse.Namespace) -> int:
     """
     lifecycle.setup_logging(args.log_level, node="bench")
     settings = resolve(args)
+    dpcsas_settings = bench_dpcsas.resolve(args)
     lifecycle.install_signal_handlers()
     run_ = _Run(settings)
     doc: dict[str, Any] = {"bench": "mpccsas", "host": host_info(), "config": _config(settings)}
@@ -316,6 +321,11 @@ def run(args: argparse.Namespace) -> int:
             doc["loss"] = bench_loss.measure(
                 endpoint, s.loss_n, s.loss_ps, rounds=s.loss_rounds, period_s=max(PERIOD_MIN_S, 0.01 * s.loss_n),
                 workdir=run_.work, log_level=s.log_level, attempt=run_.attempt, step=run_.step,
+            )  # fmt: skip
+            # DP-CSAS over the network against one MPC-CSAS round (nodes/bench/dpcsas_net.py)
+            doc["dpcsas"] = bench_dpcsas.measure(
+                endpoint, dpcsas_settings, doc, workdir=run_.work, log_level=s.log_level, attempt=run_.attempt,
+                step=run_.step,
             )  # fmt: skip
         run_.step("router stopped; in-process sections")
         with console.status("MPC-CSAS vs DP-CSAS") as status:

@@ -19,7 +19,7 @@ from tests.integration.procs import ProcSet, python_argv
 pytestmark = pytest.mark.integration
 
 BENCH_EXIT_S = 240.0
-SECTIONS = ("fanout_vs_round", "express", "mpc_vs_dpcsas", "bytes", "crypto_codec", "host", "scale", "loss")
+SECTIONS = ("fanout_vs_round", "express", "mpc_vs_dpcsas", "bytes", "crypto_codec", "host", "scale", "loss", "dpcsas")
 
 
 def live_pids_mentioning(text: str) -> list[int]:
@@ -70,6 +70,18 @@ def test_quick_bench_writes_every_section_and_leaves_no_process(procs: ProcSet, 
     assert [r["mu_fraction"] for r in case["dpcsas"]] == [0.9, 0.5, 0.25]
     assert all(positive(r["iterations"]) and positive(r["wall_s"]) for r in case["dpcsas"])
     assert all(positive(x) for x in case["time_ratio_dpcsas_over_mpc"].values())
+
+    # DP-CSAS over the network, N=6 at mu 0.9 of the bound (--quick), against the round measured above.
+    dp = doc["dpcsas"]
+    (run,) = dp["6"]
+    assert run["mu_fraction"] == 0.9 and positive(run["iterations"]) and positive(run["wall_s"])
+    if run["converged"]:  # within --quick's wall cap: the same run as in one process, in the band
+        assert run["iterations"] == run["in_process_iterations"] and run["max_error_kmh"] <= dp["band_kmh"]
+    # per iteration: a speed and a derivative per vehicle, one sum; plus a start and a stop
+    assert run["messages"] == 2 * 6 * (run["iterations"] + 1) + run["iterations"] + 2
+    mpc = dp["mpc_round"]
+    assert mpc["source"] == "fanout_vs_round" and mpc["wall_s"] == entry["round"]["p50_ms"] / 1e3
+    assert dp["speedup"] == pytest.approx(run["wall_s"] / dp["mpc_round"]["wall_s"]) and dp["speedup"] > 1
 
     shares = {s["M"]: s for s in doc["bytes"]["share"]}
     assert shares[19]["payload_bytes"] == 152  # the paper's figure: 19 uint64 values
