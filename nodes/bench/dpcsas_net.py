@@ -14,7 +14,8 @@ Keys: ``{"6": [{mu, mu_fraction, iterations, wall_s, messages, converged, ...}],
 "speedup", "mpc_round", ...}``. ``speedup`` = the DP-CSAS wall time at N=6, mu 0.9, over one
 MPC-CSAS round's at N=6: the round's p50 from this run's ``fanout_vs_round`` if it has N=6,
 otherwise a fleet of 6 measured here, right after (``mpc_round.source`` says which). A capped
-run makes ``speedup`` a lower bound (``speedup_lower_bound``).
+run makes ``speedup`` a lower bound (``speedup_lower_bound``); ``speedup_projected`` uses its
+``projected_wall_s`` instead (the same as ``speedup`` for a run that converged).
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ MPC_PERIOD_S = 0.2
 _DEFAULTS: dict[str, tuple[Any, Any]] = {
     "dpcsas_n": ((6, 120), (6,)),
     "dpcsas_mu": ((0.9, 0.5, 0.25), (0.9,)),
-    "dpcsas_max_wall": (60.0, 20.0),
+    "dpcsas_max_wall": (60.0, 30.0),
 }
 
 
@@ -61,7 +62,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dpcsas-mu", type=float, nargs="+",
                         help="its step sizes, as fractions of the bound (0.9 0.5 0.25; --quick 0.9)")  # fmt: skip
     parser.add_argument("--dpcsas-max-wall", type=float,
-                        help="wall-time cap of one DP-CSAS run, s (60; --quick 20): a longer run stops "
+                        help="wall-time cap of one DP-CSAS run, s (60; --quick 30): a longer run stops "
                         "unconverged")  # fmt: skip
 
 
@@ -164,6 +165,8 @@ def measure(
     mpc = section["mpc_round"]
     section["speedup"] = None if base is None or mpc is None else base["wall_s"] / mpc["wall_s"]
     section["speedup_lower_bound"] = base is not None and not base["converged"]
+    projected = None if base is None else base["projected_wall_s"]
+    section["speedup_projected"] = None if projected is None or mpc is None else projected / mpc["wall_s"]
     if base is not None and mpc is not None:
         step(f"  DP-CSAS at N={SPEEDUP_N}, mu {SPEEDUP_MU}: {base['wall_s']:.2f} s vs one MPC-CSAS round "
              f"{mpc['wall_s'] * 1e3:.1f} ms: {section['speedup']:.0f}x")  # fmt: skip
