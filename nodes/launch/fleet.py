@@ -78,7 +78,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--method", choices=("mpc", "dpcsas"), default="mpc",
                         help="mpc (default): MPC-CSAS rounds; dpcsas: the DP-CSAS baseline, iterations until "
                         "every vehicle is within --band-kmh of the optimum")  # fmt: skip
-    from nodes.launch import dpcsas_fleet
+    from nodes.launch import dpcsas_fleet  # here, not at the top: it imports this module
 
     dpcsas_fleet.add_arguments(parser)
 
