@@ -102,7 +102,7 @@ def test_quick_bench_writes_every_section_and_leaves_no_process(procs: ProcSet, 
     # per iteration: a speed and a derivative per vehicle, one sum; plus a start and a stop
     assert run["messages"] == 2 * 6 * (run["iterations"] + 1) + run["iterations"] + 2
     mpc = dp["mpc_round"]
-    assert mpc["source"] == "fanout_vs_round" and mpc["wall_s"] == entry["round"]["p50_ms"] / 1e3
+    assert mpc["source"] == "fanout_vs_round" and mpc["wall_s"] == entries[6]["round"]["p50_ms"] / 1e3
     assert dp["speedup"] == pytest.approx(run["wall_s"] / dp["mpc_round"]["wall_s"]) and dp["speedup"] > 1
 
     shares = {s["M"]: s for s in doc["wire_bytes"]["share"]}
