@@ -57,18 +57,26 @@ def latency_vs_n(entries: list[dict[str, Any]], path: Path) -> None:
     plt.close(fig)
 
 
-def _dpcsas_points(section: Any) -> dict[float, list[tuple[int, float]]]:
-    """``{mu: [(N, wall_s), ...]}`` from a ``dpcsas`` section (entries of other shapes ignored)."""
-    out: dict[float, list[tuple[int, float]]] = {}
+def _dpcsas_points(section: Any) -> dict[float, list[tuple[int, float, bool]]]:
+    """``{mu_fraction: [(N, wall_s, converged), ...]}`` from a ``dpcsas`` section: the step size
+    as a fraction of its bound (mu itself depends on N); a capped run's ``projected_wall_s``
+    where it has one. Entries of other shapes are ignored."""
+    out: dict[float, list[tuple[int, float, bool]]] = {}
     if not isinstance(section, dict):
         return out
     for key, runs in section.items():
         if not str(key).isdigit() or not isinstance(runs, list):
             continue
         for r in runs:
-            if isinstance(r, dict) and isinstance(r.get("wall_s"), (int, float)) and r.get("mu") is not None:
-                out.setdefault(float(r["mu"]), []).append((int(key), float(r["wall_s"])))
-    return {mu: sorted(points) for mu, points in out.items()}
+            if not isinstance(r, dict) or not isinstance(r.get("wall_s"), (int, float)):
+                continue
+            frac = r.get("mu_fraction", r.get("mu"))
+            if frac is None:
+                continue
+            converged = r.get("converged", True) is not False
+            wall = r["wall_s"] if converged else r.get("projected_wall_s") or r["wall_s"]
+            out.setdefault(float(frac), []).append((int(key), float(wall), converged))
+    return {frac: sorted(points) for frac, points in out.items()}
 
 
 def time_to_advice(doc: dict[str, Any], path: Path) -> bool:
@@ -89,14 +97,19 @@ def time_to_advice(doc: dict[str, Any], path: Path) -> bool:
     if measured:
         ns_m, walls = zip(*sorted(measured), strict=True)
         ax.plot(ns_m, walls, "s-", color="tab:green", label="MPyC: secure sum + arg-min")
-    for mu, points in sorted(dpcsas.items()):
-        ns_d, walls_d = zip(*points, strict=True)
-        ax.plot(ns_d, walls_d, "^--", label=f"DP-CSAS over the network, mu={mu:g}")
+    for frac, points in sorted(dpcsas.items(), reverse=True):
+        ns_d, walls_d, _ = zip(*points, strict=True)
+        (line,) = ax.plot(ns_d, walls_d, "^--", label=f"DP-CSAS over the network, mu = {frac:g} x bound")
+        for n, wall, ok in points:  # hollow: capped, the wall time projected from its iterations
+            if not ok:
+                ax.plot([n], [wall], "^", color=line.get_color(), markerfacecolor="white")
+    if any(not ok for p in dpcsas.values() for _, _, ok in p):
+        ax.plot([], [], "^", color="grey", markerfacecolor="none", label="DP-CSAS capped: projected")
     ax.set_xlabel("vehicles / parties N (one process each)")
     ax.set_ylabel("time to advice, s")
     ax.set_yscale("log")
     ax.set_xscale("log")
-    ax.set_xticks(sorted({*rounds, *(n for n, _ in measured), *(n for p in dpcsas.values() for n, _ in p)}))
+    ax.set_xticks(sorted({*rounds, *(n for n, _ in measured), *(n for p in dpcsas.values() for n, _, _ in p)}))
     ax.xaxis.set_major_formatter(ScalarFormatter())
     ax.xaxis.set_minor_formatter(NullFormatter())
     ax.grid(True, which="both", alpha=0.3)
