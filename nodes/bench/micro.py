@@ -144,7 +144,11 @@ def mpc_vs_dpcsas(
         progress(f"MPC-CSAS fake-link rounds, N={n}")
         mpc = _mpc(fleet, mpc_rounds, best.speed_kmh)
         # Digraph.adjacency is "i sends to j"; DP-CSAS mixes over "i hears j".
-        hears = Digraph.ring([v for v, _ in fleet]).adjacency().T
+        # The adjacency is in sorted-id order; the models and s0 are in the fleet's order.
+        ids = [v for v, _ in fleet]
+        ring = Digraph.ring(ids)
+        order = [ring.nodes.index(v) for v in ids]
+        hears = ring.adjacency().T[np.ix_(order, order)]
         runs = []
         for frac in mu_fractions:
             progress(f"DP-CSAS N={n}, mu = {frac} x bound")
