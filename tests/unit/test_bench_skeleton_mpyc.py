@@ -133,7 +133,10 @@ def test_plots_draw_what_is_there_and_dpcsas_only_when_present(tmp_path: Path) -
     assert bench_plots.write(doc, tmp_path) == [bench_plots.LATENCY_PNG, bench_plots.ADVICE_PNG]
     assert bench_plots._dpcsas_points(None) == {}
     doc["dpcsas"] = {"6": [{"mu": 0.9, "iterations": 3575, "wall_s": 4.0, "messages": 1}], "speedup": 100.0}
-    assert bench_plots._dpcsas_points(doc["dpcsas"]) == {0.9: [(6, 4.0)]}
+    assert bench_plots._dpcsas_points(doc["dpcsas"]) == {0.9: [(6, 4.0, True)]}
+    # by the step size's fraction of its bound; a capped run at its projected time
+    capped = {"mu": 0.01, "mu_fraction": 0.5, "wall_s": 60.0, "converged": False, "projected_wall_s": 900.0}
+    assert bench_plots._dpcsas_points({"120": [capped]}) == {0.5: [(120, 900.0, False)]}
     assert bench_plots.write(doc, tmp_path / "again") == [bench_plots.LATENCY_PNG, bench_plots.ADVICE_PNG]
     assert (tmp_path / "again" / bench_plots.ADVICE_PNG).stat().st_size > 0
     assert bench_plots.write({}, tmp_path / "none") == []
