@@ -7,14 +7,25 @@
 #             station only through it, as they would from another host or zone
 #
 #   docker compose up --build     # rounds start once all six vehicles have checked in
-#   docker compose logs -f base   # "member ... joined", round progress
+#   docker compose logs -f base   # "member ... joined", then a line per round
 #   docker compose down -v        # -v also drops the key volume
 #
-# router-a is published on 127.0.0.1:7447, so host-side tools can join the mesh, e.g.
-#   mpccsas fleet ... / a SUMO bridge with --connect tcp/127.0.0.1:7447
+# router-a is published on 127.0.0.1:7447 (MPCCSAS_PORT changes the host side), so host-side
+# tools can join the mesh with --connect tcp/127.0.0.1:7447. The vehicles seal their advice to
+# `observer` too, whose key is provisioned with the fleet: scripts/compose-check reads it from
+# the volume and verifies every round from the host.
 # Keys: the one-shot `provision` service runs `mpccsas keys`, which writes one key file per
 # node into the `keys` volume; later `up`s keep those keys (a changed node set is refused:
 # re-provision with `docker compose run --rm provision keys ... --force`).
+#
+# Profile `demo`: the closed-loop SUMO highway demo (`mpccsas demo`: its own router, base
+# station, dummy, bridge and one process per car, all in one container, with no network),
+# writing report.json and the plots to ./out/compose-demo:
+#   mkdir -p out/compose-demo
+#   MPCCSAS_UID=$(id -u) MPCCSAS_GID=$(id -g) docker compose --profile demo up demo
+#
+# Building with no registry and no package index: MPCCSAS_BASE (a local image with python3)
+# and MPCCSAS_WHEELS (a folder of wheels in the build context), see Dockerfile.
 # Checked offline: check-jsonschema --builtin-schema vendor.compose-spec docker-compose.yml,
 # and by tests/integration/test_deploy.py (every command parses as an mpccsas invocation).
 name: mpccsas
@@ -24,6 +35,9 @@ x-image: &image
   build:
     context: .
     dockerfile: Dockerfile
+    args:
+      BASE: ${MPCCSAS_BASE:-python:3.11-slim}
+      WHEELS: ${MPCCSAS_WHEELS:-}
   init: true                 # tini as PID 1: forwards SIGTERM; nodes exit 0 on it
   stop_grace_period: 10s
 
@@ -56,7 +70,7 @@ x-on-router-b: &on-router-b
 services:
   provision:
     <<: *image
-    command: ["keys", "--out", "/keys", "--config", "configs/paper_case1.toml"]
+    command: ["keys", "--out", "/keys", "--config", "configs/paper_case1.toml", "--node", "observer:observer"]
     volumes:
       - keys:/keys
     network_mode: none
@@ -68,7 +82,7 @@ services:
     restart: unless-stopped
     networks: [backbone, site-a]
     ports:
-      - "127.0.0.1:7447:7447"
+      - "127.0.0.1:${MPCCSAS_PORT:-7447}:7447"
     healthcheck: *router-health
 
   router-b:
@@ -127,21 +141,24 @@ services:
   vehicle-r004:
     <<: *node
     command: ["vehicle", "--key", "/keys/R004-1.key", "--model", "R004", "--zone", "zone-0", "--config", "configs/paper_case1.toml",
-              "--connect", "tcp/router-a:7447", "--connect-timeout-ms", "-1"]
+              "--connect", "tcp/router-a:7447", "--connect-timeout-ms", "-1",
+              "--advice-to", "observer"]
     networks: [site-a]
     depends_on: *on-router-a
 
   vehicle-r005:
     <<: *node
     command: ["vehicle", "--key", "/keys/R005-1.key", "--model", "R005", "--zone", "zone-0", "--config", "configs/paper_case1.toml",
-              "--connect", "tcp/router-a:7447", "--connect-timeout-ms", "-1"]
+              "--connect", "tcp/router-a:7447", "--connect-timeout-ms", "-1",
+              "--advice-to", "observer"]
     networks: [site-a]
     depends_on: *on-router-a
 
   vehicle-r011:
     <<: *node
     command: ["vehicle", "--key", "/keys/R011-1.key", "--model", "R011", "--zone", "zone-0", "--config", "configs/paper_case1.toml",
-              "--connect", "tcp/router-a:7447", "--connect-timeout-ms", "-1"]
+              "--connect", "tcp/router-a:7447", "--connect-timeout-ms", "-1",
+              "--advice-to", "observer"]
     networks: [site-a]
     depends_on: *on-router-a
 
@@ -149,23 +166,42 @@ services:
   vehicle-r012:
     <<: *node
     command: ["vehicle", "--key", "/keys/R012-1.key", "--model", "R012", "--zone", "zone-0", "--config", "configs/paper_case1.toml",
-              "--connect", "tcp/router-b:7447", "--connect-timeout-ms", "-1"]
+              "--connect", "tcp/router-b:7447", "--connect-timeout-ms", "-1",
+              "--advice-to", "observer"]
     networks: [site-b]
     depends_on: *on-router-b
 
   vehicle-r018:
     <<: *node
     command: ["vehicle", "--key", "/keys/R018-1.key", "--model", "R018", "--zone", "zone-0", "--config", "configs/paper_case1.toml",
-              "--connect", "tcp/router-b:7447", "--connect-timeout-ms", "-1"]
+              "--connect", "tcp/router-b:7447", "--connect-timeout-ms", "-1",
+              "--advice-to", "observer"]
     networks: [site-b]
     depends_on: *on-router-b
 
   vehicle-r019:
     <<: *node
     command: ["vehicle", "--key", "/keys/R019-1.key", "--model", "R019", "--zone", "zone-0", "--config", "configs/paper_case1.toml",
-              "--connect", "tcp/router-b:7447", "--connect-timeout-ms", "-1"]
+              "--connect", "tcp/router-b:7447", "--connect-timeout-ms", "-1",
+              "--advice-to", "observer"]
     networks: [site-b]
     depends_on: *on-router-b
+
+  # --- profile demo: the closed-loop SUMO demo, everything inside one container
+  demo:
+    <<: *image
+    profiles: [demo]
+    command: ["demo", "--out", "/out"]
+    # The host user's ids (MPCCSAS_UID/GID), so the files in ./out/compose-demo are theirs.
+    user: "${MPCCSAS_UID:-10001}:${MPCCSAS_GID:-10001}"
+    environment:
+      # Writable whatever the uid (the image user's home is only the image user's).
+      MPCCSAS_CACHE: /tmp/mpccsas-cache
+      MPLCONFIGDIR: /tmp/matplotlib
+    volumes:
+      - ./out/compose-demo:/out
+    network_mode: none      # its router, base station and cars talk over the container's loopback
+    restart: "no"
 
 volumes:
   keys: {}

@@ -129,7 +129,10 @@ def run(args: argparse.Namespace) -> int:
     seed = cfg.scenario.seed if args.seed is None else args.seed
     out: Path = args.out
     logs = out / "logs"
-    logs.mkdir(parents=True, exist_ok=True)
+    try:
+        logs.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:  # e.g. a bind-mounted folder the container's user may not write
+        raise ConfigError(f"--out: cannot write to {out}: {exc.strerror}") from exc
     t0 = time.monotonic()
     models = type_models(cfg)
     with console.status("computing the emission curves of the vehicle classes (SUMO emissionsMap)"):

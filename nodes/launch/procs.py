@@ -304,14 +304,17 @@ def spawn(
     name: str,
     env: dict[str, str] | None = None,
     *,
-    cwd: Path = REPO_ROOT,
+    cwd: Path | None = None,
     stderr_path: Path | None = None,
 ) -> Proc:
     """Start ``argv`` as a child in its own process group, its output read by threads.
 
     ``env`` adds to (and overrides) this process's environment; the repository root is put on
     ``PYTHONPATH`` and ``PYTHONUNBUFFERED=1`` is set so that children print line by line. stdin
-    is ``/dev/null``. With ``stderr_path`` the child's stderr is appended to that file.
+    is ``/dev/null``. With ``stderr_path`` the child's stderr is appended to that file. The
+    child runs in ``cwd``, by default the caller's working directory: the relative paths a
+    launcher passes on (``--config configs/...``) mean what they meant to its user, also after a
+    non-editable install, where the package's folder is site-packages.
     """
     child_env = child_environment(env)
     err: Any = subprocess.PIPE

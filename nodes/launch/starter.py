@@ -218,7 +218,7 @@ class Starter:
         name: str,
         env: dict[str, str] | None = None,
         *,
-        cwd: Path = REPO_ROOT,
+        cwd: Path | None = None,
         stderr_path: Path | None = None,
     ) -> Proc:
         """Start ``argv`` as :func:`nodes.launch.procs.spawn` would (same environment, own process
@@ -239,7 +239,7 @@ class Starter:
             self.spawned += 1
         return spawn(argv, name, env, cwd=cwd, stderr_path=stderr_path)
 
-    def _fork(self, argv: list[str], name: str, env: dict[str, str] | None, cwd: Path,
+    def _fork(self, argv: list[str], name: str, env: dict[str, str] | None, cwd: Path | None,
               stderr_path: Path | None) -> Proc:  # fmt: skip
         assert self._sock is not None
         if not self._ready:
@@ -251,7 +251,9 @@ class Starter:
         else:
             err_r, err_w = os.pipe()
         try:
-            request = {"argv": argv, "env": child_environment(env), "cwd": str(cwd), "name": name}
+            # The caller's working directory by default, as spawn (relative --config paths).
+            where = cwd if cwd is not None else Path.cwd()
+            request = {"argv": argv, "env": child_environment(env), "cwd": str(where), "name": name}
             socket.send_fds(self._sock, [json.dumps(request).encode()], [out_w, err_w])
         except BaseException:
             for fd in (out_r, err_r):

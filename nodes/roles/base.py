@@ -342,6 +342,11 @@ class BaseNode:
             "exposed_to_base": sorted(v for v, n in self.timing.coalitions.items() if n <= 1),
         }  # fmt: skip
         self.rt.publish_report(topics.report(self.rt.zone), "report", body)
+        if status != "empty":  # empty steps come every period while nobody is in the zone
+            # Round progress for whoever tails this node's log (`docker compose logs -f base`).
+            took_ms = (time.time() - self.timing.announce_wall) * 1e3 if self.timing.announce_wall else 0.0
+            self.rt.log.info("round %d %s: %d members, position %d, %.0f ms%s", round_id, status, len(members),
+                             wire_index, took_ms, f" ({reason})" if reason else "")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:

@@ -22,6 +22,7 @@ import contextlib
 import io
 import json
 import os
+import re
 import shlex
 import shutil
 import subprocess
@@ -73,11 +74,18 @@ CERT_NAMES = ("base", "dummy", "observer", "R004-1", "R005-1")
 
 @dataclass
 class Dockerfile:
+    """One stage of a Dockerfile (``stages`` holds them all, by name; this object is the last)."""
+
     base: str = ""
+    name: str = ""
     workdir: PurePosixPath = field(default_factory=lambda: PurePosixPath("/"))
     entrypoint: list[str] = field(default_factory=list)
-    copies: list[tuple[list[str], PurePosixPath]] = field(default_factory=list)  # (sources, dest)
+    copies: list[tuple[list[str], PurePosixPath]] = field(default_factory=list)  # (sources, dest) from the context
+    copies_from: list[tuple[str, list[str], PurePosixPath]] = field(default_factory=list)  # (stage, sources, dest)
     runs: list[str] = field(default_factory=list)
+    env: dict[str, str] = field(default_factory=dict)
+    args: dict[str, str] = field(default_factory=dict)  # ARG defaults, global ones included
+    stages: dict[str, Dockerfile] = field(default_factory=dict)
 
     def repo_path(self, container_path: str) -> Path | None:
         """The repository file that ends up at ``container_path`` (relative paths start at the
@@ -92,8 +100,17 @@ class Dockerfile:
         return None
 
 
+def _expand(text: str, values: dict[str, str]) -> str:
+    """``${NAME}`` and ``$NAME`` replaced by the ARG/ENV values known (unknown ones stay)."""
+    return re.sub(r"\$\{(\w+)\}|\$(\w+)", lambda m: values.get(m[1] or m[2], m[0]), text)
+
+
 def parse_dockerfile(text: str) -> Dockerfile:
-    df = Dockerfile()
+    """The Dockerfile's last stage (the image), every stage in its ``stages``; ARG defaults
+    expanded as a build without ``--build-arg`` would (an empty one drops out of a COPY)."""
+    global_args: dict[str, str] = {}
+    df: Dockerfile | None = None
+    stages: dict[str, Dockerfile] = {}
     logical = text.replace("\\\n", " ")
     for raw in logical.splitlines():
         line = raw.strip()
@@ -101,17 +118,35 @@ def parse_dockerfile(text: str) -> Dockerfile:
             continue
         word, _, rest = line.partition(" ")
         word, rest = word.upper(), rest.strip()
-        if word == "FROM":
-            df.base = rest.split()[0]
+        if word == "ARG":
+            name, _, default = rest.partition("=")
+            (global_args if df is None else df.args)[name] = default
+        elif word == "FROM":
+            parts = rest.split()
+            df = Dockerfile(base=_expand(parts[0], global_args), args=dict(global_args), stages=stages)
+            df.name = parts[2] if len(parts) == 3 and parts[1].upper() == "AS" else str(len(stages))
+            stages[df.name] = df
+        elif df is None:
+            continue
         elif word == "WORKDIR":
             df.workdir = df.workdir / rest
+        elif word == "ENV":
+            for pair in shlex.split(rest):
+                key, _, value = pair.partition("=")
+                df.env[key] = _expand(value, {**df.args, **df.env})
         elif word == "COPY":
-            parts = [p for p in shlex.split(rest) if not p.startswith("--")]
-            df.copies.append((parts[:-1], df.workdir / parts[-1]))
+            words = shlex.split(_expand(rest, {**df.args, **df.env}))
+            flags = dict(w[2:].partition("=")[::2] for w in words if w.startswith("--"))
+            parts = [p for p in words if not p.startswith("--")]
+            if "from" in flags:
+                df.copies_from.append((flags["from"], parts[:-1], df.workdir / parts[-1]))
+            else:
+                df.copies.append((parts[:-1], df.workdir / parts[-1]))
         elif word == "RUN":
             df.runs.append(rest)
         elif word == "ENTRYPOINT":
             df.entrypoint = json.loads(rest)
+    assert df is not None, "no FROM in the Dockerfile"
     return df
 
 
@@ -221,18 +256,45 @@ def test_compose_file_matches_the_compose_spec() -> None:
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
+# What SUMO's wheels link against (bridge: libX11.so.6; emissionsMap: libatomic.so.1), as Debian names them.
+SUMO_RUNTIME_PACKAGES = {"libx11-6", "libxext6", "libxrender1", "libgl1", "libatomic1"}
+
+
 @pytest.mark.timeout(30)
 def test_dockerfile_installs_the_package_on_python_311_slim() -> None:
     df = parse_dockerfile(DOCKERFILE.read_text())
+    # Without --build-arg: python:3.11-slim, and the package index (WHEELS empty).
     assert df.base == "python:3.11-slim"
-    assert any(run.split() == ["pip", "install", "."] for run in df.runs), df.runs
+    assert df.args.get("BASE") == "python:3.11-slim"
+    builds = [stage for stage in df.stages.values() if stage is not df]
+    assert len(builds) == 1, f"one build stage and the image, got {list(df.stages)}"
+    (build,) = builds
+    assert build.base == df.base, "the venv is built on the image's own base (same python)"
+    assert build.args.get("WHEELS") == "", "WHEELS (a folder of wheels) is a build argument, empty by default"
+    install = [run for run in build.runs if re.search(r"pip install\b.*\s\.$", run)]
+    assert install, f"the build stage runs no `pip install ... .`: {build.runs}"
+    assert "--no-index" in install[0] and "--find-links" in install[0], "wheels given: no package index"
+    venv = re.search(r"python3 -m venv (\S+)", " ".join(build.runs))
+    assert venv, "the build stage makes a venv (Debian's python is externally managed)"
+    assert (build.name, [venv[1]], PurePosixPath(venv[1])) in df.copies_from, "the image takes the venv"
+    assert df.env.get("PATH", "").split(":")[0] == f"{venv[1]}/bin", "the venv's mpccsas comes first on PATH"
+    assert {"/usr/bin", "/bin"} <= set(df.env["PATH"].split(":")), "PATH keeps the system folders"
     assert df.entrypoint == ["mpccsas"]
-    for sources, _dest in df.copies:
-        for src in sources:
-            assert (REPO / src).exists(), f"Dockerfile copies {src}, which is not in the repository"
+    for stage in df.stages.values():
+        for sources, _dest in stage.copies:
+            for src in sources:
+                assert (REPO / src).exists(), f"Dockerfile copies {src}, which is not in the repository"
     # What `pip install .` needs (pyproject's readme included), and what the nodes read.
-    for needed in ("pyproject.toml", "README.md", "mpccsas", "nodes", "configs"):
-        assert df.repo_path(needed) == REPO / needed, f"the image has no /app/{needed}"
+    for needed in ("pyproject.toml", "README.md", "mpccsas", "nodes"):
+        assert build.repo_path(needed) == REPO / needed, f"the build stage has no {build.workdir / needed}"
+    assert df.repo_path("configs") == REPO / "configs", "the image has no /app/configs"
+    assert df.workdir == PurePosixPath("/app")
+    # SUMO's runtime libraries, and a home the image user can write (the emission-curve cache).
+    final_runs = " ".join(df.runs)
+    missing = {pkg for pkg in SUMO_RUNTIME_PACKAGES if not re.search(rf"(?<![\w.-]){pkg}(?![\w.-])", final_runs)}
+    assert not missing, f"the image does not install SUMO's runtime libraries {missing}"
+    user = re.search(r"useradd .*--create-home --home-dir (\S+)", final_runs)
+    assert user and df.env.get("HOME") == user[1], "the image user needs a home of its own, and HOME set to it"
     ignored = set(DOCKERIGNORE.read_text().split())
     assert {".git", ".venv", "certs"} <= ignored, "local state and private keys stay out of the build context"
 
@@ -363,10 +425,18 @@ def test_compose_key_files_are_the_ones_provision_writes(compose: Compose, tmp_p
         if service.command == "base":
             assert service.args.min_members == len(fleet_models), "the base should wait for the whole fleet"
             assert plan.get(service.args.dummy_id) == "dummy"
-    assert seen == set(plan), f"keys provisioned for nobody: {set(plan) - seen}"
+    # The rest are for host-side tools (scripts/compose-check's observer), and the vehicles seal
+    # their advice to them.
+    host_side = set(plan) - seen
+    assert {plan[node_id] for node_id in host_side} <= {"observer"}, f"keys provisioned for nobody: {host_side}"
+    for service in compose.services.values():
+        if service.command == "vehicle":
+            assert set(service.args.advice_to or ()) == host_side, f"{service.name} seals its advice to {host_side}"
 
     # And the command really writes them: run it (into a temporary folder), twice.
-    argv = ["--out", str(tmp_path / "keys"), *(x for p in provision.args.config for x in ("--config", str(p)))]
+    # The service's own arguments, with --out moved to the temporary folder.
+    argv = provision.argv[1:]
+    argv[argv.index("--out") + 1] = str(tmp_path / "keys")
     run = {"capture_output": True, "text": True, "timeout": 60, "cwd": REPO}
     first = subprocess.run(python_argv("nodes.launch.keys_cmd", *argv), **run)
     assert first.returncode == 0, first.stderr
