@@ -28,7 +28,8 @@
 # and MPCCSAS_WHEELS (a folder of wheels in the build context), see Dockerfile.
 # Checked offline: check-jsonschema --builtin-schema vendor.compose-spec docker-compose.yml,
 # and by tests/integration/test_deploy.py (every command parses as an mpccsas invocation).
-name: mpccsas
+# Run for real by scripts/compose-check, with compose v2 or v1 (so no top-level `name:`, which
+# v1 refuses: the project is named after the folder, or -p NAME).
 
 x-image: &image
   image: mpccsas:dev
