@@ -18,16 +18,21 @@ FROM ${BASE} AS build
 ARG WHEELS=
 ENV PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
+# COPY needs one source that exists: pyproject.toml stands in when WHEELS is empty.
+COPY pyproject.toml ${WHEELS} /wheels/
+# The dependencies first, in a layer of their own, so a change to the code does not reinstall
+# them. A venv, not the system site: Debian's python refuses pip installs (externally managed).
+RUN python3 -m venv /opt/mpccsas \
+    && python3 -c 'import tomllib; print(*tomllib.load(open("/wheels/pyproject.toml", "rb"))["project"]["dependencies"], sep="\n")' \
+        >/tmp/requirements.txt \
+    && if ls /wheels/*.whl >/dev/null 2>&1; then set -- --no-index --find-links /wheels; fi \
+    && /opt/mpccsas/bin/pip install "$@" -r /tmp/requirements.txt
 WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY mpccsas ./mpccsas
 COPY nodes ./nodes
-# COPY needs one source that exists: pyproject.toml stands in when WHEELS is empty.
-COPY pyproject.toml ${WHEELS} /wheels/
-# A venv, not the system site: Debian's python refuses pip installs (externally managed).
-RUN python3 -m venv /opt/mpccsas \
-    && if ls /wheels/*.whl >/dev/null 2>&1; then set -- --no-index --find-links /wheels; fi \
-    && /opt/mpccsas/bin/pip install "$@" .
+RUN if ls /wheels/*.whl >/dev/null 2>&1; then set -- --no-index --find-links /wheels; fi \
+    && /opt/mpccsas/bin/pip install "$@" --no-deps .
 
 # ---- the image: the venv, the configs, SUMO's runtime libraries, an unprivileged user
 FROM ${BASE}
