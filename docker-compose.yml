@@ -199,6 +199,7 @@ services:
       # Writable whatever the uid (the image user's home is only the image user's).
       MPCCSAS_CACHE: /tmp/mpccsas-cache
       MPLCONFIGDIR: /tmp/matplotlib
+      COLUMNS: "120"        # no terminal under `up`: the summary's width
     volumes:
       - ./out/compose-demo:/out
     network_mode: none      # its router, base station and cars talk over the container's loopback
