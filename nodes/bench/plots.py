@@ -97,9 +97,11 @@ def time_to_advice(doc: dict[str, Any], path: Path) -> bool:
     if measured:
         ns_m, walls = zip(*sorted(measured), strict=True)
         ax.plot(ns_m, walls, "s-", color="tab:green", label="MPyC: secure sum + arg-min")
-    for frac, points in sorted(dpcsas.items(), reverse=True):
+    dp_colours = ["tab:blue", "tab:orange", "tab:purple", "tab:brown", "tab:grey"]  # not MPyC's green
+    for i, (frac, points) in enumerate(sorted(dpcsas.items(), reverse=True)):
         ns_d, walls_d, _ = zip(*points, strict=True)
-        (line,) = ax.plot(ns_d, walls_d, "^--", label=f"DP-CSAS over the network, mu = {frac:g} x bound")
+        (line,) = ax.plot(ns_d, walls_d, "^--", color=dp_colours[i % len(dp_colours)],
+                          label=f"DP-CSAS over the network, mu = {frac:g} x bound")  # fmt: skip
         for n, wall, ok in points:  # hollow: capped, the wall time projected from its iterations
             if not ok:
                 ax.plot([n], [wall], "^", color=line.get_color(), markerfacecolor="white")
