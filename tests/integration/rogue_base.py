@@ -77,8 +77,9 @@ def main(argv: list[str] | None = None) -> int:
             members.add(tokens.get(timeout=max(deadline - time.monotonic(), 0.01)))
         ids = sorted(members)
         lifecycle.ready("rogue-base", members=ids)
-        # The base station knows every member's public key (from its certificate): it MACs
-        # each seat for its member.
+        # A base station knows every member's public key (a real one from the certificates it
+        # fetches; this test process reads it from the provisioned key files, the same key):
+        # it MACs each seat for its member.
         ring = Keyring(keys.identity, _directory(keys, args.key.parent, ids), z)
         machine = BaseStationMachine("base", zone.round, dummy_id="dummy", first_round=time.time_ns() // 1_000_000)
 
