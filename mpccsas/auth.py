@@ -139,18 +139,20 @@ class Keyring:
             self._mac_keys[peer] = key
         return key
 
+    def _tag(self, kind: Kind | str, sender: str, recipient: str, body: bytes) -> bytes:
+        peer = recipient if sender == self.identity.node_id else sender
+        context = binding.mac_context(str(kind), self.zone, sender, recipient)
+        return hashlib.blake2b(context + body, key=self._mac_key(peer), digest_size=MAC_BYTES).digest()
+
     def mac(self, kind: Kind | str, recipient: str, body: bytes) -> bytes:
         """Our MAC over ``body`` as a ``kind`` for ``recipient`` alone."""
-        context = binding.mac_context(str(kind), self.zone, self.identity.node_id, recipient)
-        return hashlib.blake2b(context + body, key=self._mac_key(recipient), digest_size=MAC_BYTES).digest()
+        return self._tag(kind, self.identity.node_id, recipient, body)
 
     def check_mac(self, sender: str, kind: Kind | str, body: bytes, tag: bytes) -> None:
         """Check that ``sender`` MAC'd ``body`` as a ``kind`` for us. Raises AuthError."""
         if type(tag) is not bytes or len(tag) != MAC_BYTES:
             raise AuthError(f"{kind} from {sender!r}: missing or short MAC")
-        context = binding.mac_context(str(kind), self.zone, sender, self.identity.node_id)
-        want = hashlib.blake2b(context + body, key=self._mac_key(sender), digest_size=MAC_BYTES).digest()
-        if not hmac.compare_digest(want, tag):
+        if not hmac.compare_digest(self._tag(kind, sender, self.identity.node_id, body), tag):
             raise AuthError(f"{kind} from {sender!r}: bad MAC")
 
     def seal(self, bound: Binding, plaintext: bytes) -> bytes:

@@ -152,6 +152,8 @@ class BaseStationMachine:
         self.dummy_id = dummy_id
         self._next_round = first_round
         self._round: _Collect | None = None
+        self._seated: dict[int, tuple[str, ...]] = {}
+        """Round -> the contributors seated in it (the last few): who gets its outcome."""
         self.transcript = False
         """When set, every accepted aggregate also yields an :class:`Accepted` event."""
 
@@ -162,6 +164,11 @@ class BaseStationMachine:
     @property
     def current(self) -> Announce | None:
         return None if self._round is None else self._round.announce
+
+    def seated(self, round_id: int) -> tuple[str, ...]:
+        """Who was seated in ``round_id`` (one of the last few): each gets its own copy of the
+        round's result or abort, even once a newer round has replaced its plan."""
+        return self._seated.get(round_id, ())
 
     @property
     def plan(self) -> RoundPlan | None:
@@ -239,6 +246,8 @@ class BaseStationMachine:
         output: list[Output] = self._abort("superseded by a newer round") if self.in_progress() else []
         self._next_round += 1
         plan = RoundPlan(announce, names, out, dummy)
+        self._seated = {rid: v for rid, v in self._seated.items() if rid >= announce.round_id - 2}
+        self._seated[announce.round_id] = plan.contributors
         self._round = _Collect(plan, Phase.COLLECTING, now + p.timeout_s, now, codec.announce_digest(announce))
         output.append(announce)
         # Each seat carries the announce: a member takes the whole invitation from one frame.

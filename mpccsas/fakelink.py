@@ -77,8 +77,6 @@ class FakeLink:
         self.drop = drop
         """Frames for which ``drop(recipient, message)`` holds are lost (tests: a missed result)."""
         self._queue: deque[tuple[str, bytes]] = deque()
-        self._seated: dict[int, list[str]] = {}
-        """Round -> the nodes sent a seat: who gets a copy of its result or abort."""
 
     def _post(self, sender: str, message: Message, outcome: RoundOutcome) -> None:
         kind = kind_of(message).value
@@ -86,7 +84,7 @@ class FakeLink:
             return  # the members take it from their seats; the broadcast is for observers
         if isinstance(message, (Result, Abort)):
             # Each seated node gets its own MAC'd copy, as over the network.
-            for t in self._seated.get(message.round_id, ()):
+            for t in self.base.seated(message.round_id):
                 data = self.keyrings[sender].pack_for(message, t)
                 outcome.bytes_by_kind[kind] += len(data)
                 outcome.messages_by_kind[kind] += 1
@@ -96,8 +94,6 @@ class FakeLink:
                 self._queue.append((t, data))
             return
         data = self.keyrings[sender].pack(message)
-        if isinstance(message, Seat):
-            self._seated.setdefault(message.round_id, []).append(message.node)
         if isinstance(message, (Share, GroupKey, Nack)):
             targets = [message.recipient]
         elif isinstance(message, Seat):

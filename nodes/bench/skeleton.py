@@ -175,7 +175,7 @@ class _RecordingLink(FakeLink):
         # Packed again here only for its length: signatures, MACs and seals have fixed sizes.
         self.frames.append((sender, message, len(self.keyrings[sender].pack(message))))
         if isinstance(message, Result):
-            self.copy_bytes = len(self.keyrings[sender].pack_for(message, self._seated[message.round_id][0]))
+            self.copy_bytes = len(self.keyrings[sender].pack_for(message, self.base.seated(message.round_id)[0]))
         super()._post(sender, message, outcome)
 
 

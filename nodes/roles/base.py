@@ -19,7 +19,7 @@ from mpccsas.basestation import BaseStationMachine
 from mpccsas.errors import ConfigError, MpccsasError
 from mpccsas.events import Accepted, Decided, Output, RoundFailed
 from mpccsas.graph import Digraph
-from mpccsas.messages import MESSAGE_TYPES, Abort, Announce, Result, Seat, valid_id
+from mpccsas.messages import MESSAGE_TYPES, Abort, Announce, Result, valid_id
 from nodes.net import lifecycle, topics, transcript, zconfig
 from nodes.net.keys import load
 from nodes.net.runtime import Item, NodeRuntime, run_loop
@@ -105,8 +105,6 @@ class BaseNode:
     cert_misses: dict[str, int] = field(default_factory=dict)
     """Token holder -> certificate fetches that ended without a valid certificate."""
     """When :meth:`_retry_uncertified` next looks at the token holders still without a certificate."""
-    _seated: dict[int, list[str]] = field(default_factory=dict)
-    """Round -> the contributors sent a seat: who gets a MAC'd copy of its result or abort."""
     sat_out: int = 0
     """Member-rounds left out because the vehicles' policy would refuse them (no vehicle to
     share with, or too few members)."""
@@ -351,15 +349,11 @@ class BaseNode:
             elif isinstance(o, MESSAGE_TYPES):
                 if isinstance(o, Announce):
                     self.timing.announce_wall = time.time()
-                    self._seated = {rid: v for rid, v in self._seated.items() if rid >= o.round_id - 2}
-                    self._seated[o.round_id] = []
-                elif isinstance(o, Seat):
-                    self._seated.setdefault(o.round_id, []).append(o.node)
                 self.timing.control_bytes += self.rt.send(o)
                 if isinstance(o, (Result, Abort)):
                     # The members take the outcome from their own MAC'd copy (no signature to
                     # verify); the signed broadcast is for observers.
-                    for node in self._seated.get(o.round_id, ()):
+                    for node in self.machine.seated(o.round_id):
                         if self.rt.knows(node):  # not one that left (its key is forgotten)
                             self.timing.control_bytes += self.rt.send_to(o, node)
 

@@ -682,3 +682,16 @@ def test_every_seat_of_a_roster_proves_itself_and_no_other_position(n: int) -> N
         if a.n_contributors > 1:
             wrong = (seat.index + 1) % a.n_contributors
             assert roster.root_from(leaf, wrong, a.n_contributors, seat.path) != a.roster
+
+
+def test_the_base_station_remembers_who_was_seated_after_a_newer_round_replaces_the_plan() -> None:
+    """A superseded round's abort goes to its own contributors, not the new round's."""
+    ids = ["a", "b", "c", "d"]
+    base = BaseStationMachine("base", RoundParams(), dummy_id="dummy")
+    first = base.start_round(ids[:3], Digraph.ring(ids[:3]), 0.0)
+    r1 = next(m for m in first if isinstance(m, Announce)).round_id
+    second = base.start_round(ids, Digraph.ring(ids), 0.1)
+    (abort,) = [m for m in second if isinstance(m, Abort)]
+    assert abort.round_id == r1
+    assert base.seated(r1) == tuple(ids[:3]) and base.seated(r1 + 1) == tuple(ids)
+    assert base.seated(r1 + 7) == ()
