@@ -5,7 +5,8 @@ A static fleet (default the paper's case 3, 122 processes) runs against a router
 car gone from radio range without a goodbye) and the launcher starts it again. The soak counts
 ok, aborted and wrong rounds (an ok round whose advice is not the oracle's for its member set:
 must be 0), the kills and restarts, and the resident memory (VmRSS) of the base station and of
-the router at ``memory_at`` ok rounds and at the end: a leak shows as growth between the two.
+the router every ``memory_at`` ok rounds (``rss_series``): a leak shows as growth that goes on with
+the kills, a high-water mark as growth that stops.
 """
 
 from __future__ import annotations
@@ -95,11 +96,12 @@ def soak(
     vehicles = zone.vehicle_ids()
     per_round = period + zone.round.timeout_s
     t0 = time.monotonic()
-    memory: dict[str, list[int | None]] = {"base": [], "router": []}
+    series: list[dict[str, Any]] = []
 
-    def sample() -> None:
-        memory["base"].append(rss_kib(fleet.procs[BASE_ID].pid))
-        memory["router"].append(rss_kib(router_pid) if router_pid is not None else None)
+    def sample(ok_rounds: int, kills: int) -> None:
+        router = rss_kib(router_pid) if router_pid is not None else None
+        series.append({"ok_rounds": ok_rounds, "kills": kills, "base": rss_kib(fleet.procs[BASE_ID].pid),
+                       "router": router})  # fmt: skip
 
     killer = Killer(fleet, kill_every_s, seed)
     try:
@@ -110,12 +112,13 @@ def soak(
             startup_s = time.monotonic() - t0
             killer.start()
             try:
-                collect(fleet, observer, memory_at, 120.0 + memory_at * per_round)
-                sample()
-                records = collect(fleet, observer, rounds, 120.0 + rounds * per_round)
+                # Every memory_at ok rounds a sample: the series tells a leak (growth that goes on
+                # with the kills) from a high-water mark that is reached once and then kept.
+                for target in [*range(memory_at, rounds, memory_at), rounds]:
+                    records = collect(fleet, observer, target, 120.0 + target * per_round)
+                    sample(target, len(killer.kills))
             except RoundsTimeout as exc:
                 raise BenchError(f"soak: {exc} ({len(killer.kills)} kills so far)") from exc
-            sample()
             killer.stop()
             fleet.stop()
     finally:
@@ -124,6 +127,7 @@ def soak(
         finally:
             fleet.stop()  # whatever the killer did, no process of the soak outlives it
     ok = [r for r in records if r["status"] == "ok"]
+    memory = {who: [series[0][who], series[-1][who]] for who in ("base", "router")}
     growth = {
         who: round(100.0 * (m[1] - m[0]) / m[0], 1) if len(m) == 2 and m[0] and m[1] else None
         for who, m in memory.items()
@@ -133,6 +137,7 @@ def soak(
         "rounds": len(records), "ok": len(ok), "aborted": len(records) - len(ok),
         "wrong": sum(1 for r in ok if _wrong(r)), "kills": len(killer.kills),
         "restarts": sum(fleet.restarts.values()), "memory_at": memory_at,
-        "rss_kib": memory, "rss_growth_pct": growth, "latency": stats_ms([r["latency_ms"] for r in ok]),
+        "rss_kib": memory, "rss_growth_pct": growth, "rss_series": series,
+        "latency": stats_ms([r["latency_ms"] for r in ok]),
         "startup_s": startup_s, "wall_s": time.monotonic() - t0,
     }  # fmt: skip

@@ -7,6 +7,8 @@ ready lines and observed events, never by sleeping.
 
 from __future__ import annotations
 
+import ctypes.util
+import platform
 import signal
 import time
 from pathlib import Path
@@ -115,3 +117,12 @@ def test_zenoh_threads_of_the_router_block_stop_signals(router: Router) -> None:
         blocked[name] = mask & stop_bits == stop_bits
     assert blocked, "expected zenoh's threads in the router"
     assert all(blocked.values()), blocked
+
+
+@pytest.mark.timeout(60)
+def test_router_tunes_glibc_malloc_before_zenoh_starts_unless_told_not_to(procs: ProcSet) -> None:
+    glibc = platform.system() == "Linux" and platform.libc_ver()[0] == "glibc"
+    if not glibc or not ctypes.util.find_library("c"):
+        pytest.skip("the tuning is glibc's mallopt")
+    assert start_router(procs).ready["allocator_tuned"] is True
+    assert start_router(procs, "--no-allocator-tuning").ready["allocator_tuned"] is False
