@@ -33,6 +33,12 @@ rule. Example (configs/paper_case1.toml)::
     [[fleet]]               # static fleets: ids are <model>-<n>, n = 1..count
     model = "R004"
     count = 1
+
+A corridor (configs/corridor.toml) lists its zones instead of ``[zone] id``: ``[[zones]]`` with
+``id``, ``start_m``, ``end_m`` (the road stretches are nodes/sumo/highway_config.py's); every zone
+shares the file's ``[zone]`` timing, ``[round]``, ``[graph]`` and ``[policy]``, and a node picks
+its zone by id (``load(path, zone)``). A corridor zone's base station and dummy are
+``base-<zone>`` and ``dummy-<zone>`` (:func:`station_ids`).
 """
 
 from __future__ import annotations
@@ -50,7 +56,7 @@ from mpccsas.policy import DEFAULT_MASKS, GraphCheck, Policy
 from mpccsas.refine import Refine
 
 TOPOLOGIES = ("ring", "complete", "random-out", "bridge")
-HIGHWAY_TABLES = frozenset({"road", "simulation", "vehicle_types", "participation", "coverage", "v2v"})
+HIGHWAY_TABLES = frozenset({"road", "simulation", "vehicle_types", "participation", "coverage", "v2v", "zones"})
 
 
 @dataclass(frozen=True, slots=True)
@@ -90,6 +96,8 @@ class ZoneConfig:
     period_s: float = 1.0
     fleet: tuple[FleetEntry, ...] = ()
     policy: PolicyConfig = field(default_factory=PolicyConfig)
+    corridor: tuple[str, ...] = ()
+    """Every zone id of a corridor file, in order along the road (empty: a one-zone file)."""
 
     @property
     def zone(self) -> str:
@@ -130,7 +138,36 @@ def _only(table: dict[str, Any], allowed: set[str], where: str) -> None:
         raise ConfigError(f"{where}: unknown keys {extra}; allowed: {sorted(allowed)}")
 
 
-def parse(data: dict[str, Any], name: str = "<config>") -> ZoneConfig:
+def station_ids(zone: str) -> tuple[str, str]:
+    """The base station's and the dummy's node ids in a corridor zone (one CA issues every
+    zone's keys, so the ids must differ from zone to zone)."""
+    return f"base-{zone}", f"dummy-{zone}"
+
+
+def corridor_ids(data: dict[str, Any]) -> tuple[str, ...]:
+    """The zone ids of a corridor's ``[[zones]]`` (empty if there is none); ConfigError if an
+    entry has no valid id or two share one. The stretches are checked by the highway config."""
+    raw = data.get("zones")
+    if raw is None:
+        return ()
+    if not isinstance(raw, list) or not raw or not all(isinstance(z, dict) for z in raw):
+        raise ConfigError("zones: must be a non-empty array of tables [[zones]] with id, start_m, end_m")
+    ids = tuple(z.get("id") for z in raw)
+    for i, zid in enumerate(ids):
+        if not isinstance(zid, str) or not valid_id(zid):
+            raise ConfigError(f"zones[{i}].id: must be 1..64 chars of [A-Za-z0-9_.-], got {zid!r}")
+    if len(set(ids)) != len(ids):
+        raise ConfigError(f"zones: ids must be unique, got {list(ids)}")
+    return ids  # type: ignore[return-value]
+
+
+def parse(data: dict[str, Any], name: str = "<config>", zone_id: str | None = None) -> ZoneConfig:
+    """The zone config of a one-zone file, or of zone ``zone_id`` of a corridor file.
+
+    Raises:
+        ConfigError: a broken field; a corridor without ``zone_id`` or without that zone; a
+            one-zone file whose zone is not ``zone_id``.
+    """
     # The highway demo keeps its scenario tables (nodes/highway_config.py) in the same file.
     _only(data, {"zone", "round", "graph", "fleet", "policy", *HIGHWAY_TABLES}, name)
     zone = data.get("zone", {})
@@ -140,7 +177,19 @@ def parse(data: dict[str, Any], name: str = "<config>") -> ZoneConfig:
     _only(rnd, {"m", "lo_kmh", "hi_kmh", "arithmetic", "mask", "mapping", "frac_bits", "cost_bound", "refine"},
           "round")  # fmt: skip
     _only(graph, {"topology", "out_degree", "seed"}, "graph")
-    zone_id = _get(zone, "id", str, "zone", "zone-0")
+    corridor = corridor_ids(data)
+    if corridor:
+        if "id" in zone:
+            raise ConfigError(f"{name}: zone.id: a corridor names its zones in [[zones]], drop zone.id")
+        if zone_id is None:
+            raise ConfigError(f"{name} is a corridor of zones {list(corridor)}: name one (--zone)")
+        if zone_id not in corridor:
+            raise ConfigError(f"--zone: {zone_id!r} is not a zone of {name} (zones: {list(corridor)})")
+    else:
+        default = _get(zone, "id", str, "zone", "zone-0")
+        if zone_id is not None and zone_id != default:
+            raise ConfigError(f"--config: {name} is zone {default!r}, --zone is {zone_id!r}")
+        zone_id = default
     if not valid_id(zone_id):
         raise ConfigError(f"zone.id: {zone_id!r} must be 1..64 chars of [A-Za-z0-9_.-]")
     period = float(_get(zone, "period_s", (int, float), "zone", 1.0))
@@ -195,6 +244,7 @@ def parse(data: dict[str, Any], name: str = "<config>") -> ZoneConfig:
         period,
         tuple(fleet),
         policy,
+        corridor,
     )
 
 
@@ -236,12 +286,13 @@ def _policy(table: dict[str, Any], params: RoundParams) -> PolicyConfig:
     return PolicyConfig(masks, min_members, min_out, band)
 
 
-def load(path: Path) -> ZoneConfig:
-    """Load and validate a zone/fleet TOML file. Raises ConfigError naming the file."""
+def load(path: Path, zone: str | None = None) -> ZoneConfig:
+    """Load and validate a zone/fleet TOML file (zone ``zone`` of a corridor file; see
+    :func:`parse`). Raises ConfigError naming the file."""
     try:
         data = tomllib.loads(path.read_text())
     except FileNotFoundError:
         raise ConfigError(f"--config: no such file {path}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"--config: {path} is not valid TOML: {exc}") from exc
-    return parse(data, str(path))
+    return parse(data, str(path), zone)

@@ -42,6 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     zconfig.add_zenoh_arguments(parser, listen=False, default_connect=[zconfig.DEFAULT_ROUTER_ENDPOINT])
     parser.add_argument("--config", type=Path, required=True, help="zone TOML ([zone], [round], [graph])")
     parser.add_argument("--key", type=Path, required=True, help="the base station's key file")
+    parser.add_argument("--zone", default=None, help="which zone of a corridor file (configs/corridor.toml) this is")
     parser.add_argument("--dummy-id", default=DEFAULT_DUMMY, help="id of the dummy vehicle node (default dummy)")
     parser.add_argument("--period", type=float, default=None, help="seconds between rounds (default: config)")
     parser.add_argument("--min-members", type=int, default=1, help="members needed before the first round")
@@ -393,7 +394,7 @@ def run(args: argparse.Namespace) -> int:
     lifecycle.install_signal_handlers()
 
     def body() -> int:
-        zone = load_zone(args.config)
+        zone = load_zone(args.config, args.zone)
         keys = load(args.key)
         if keys.role != "base":
             raise ConfigError(f"--key: {args.key} is a {keys.role} key, not a base key")

@@ -325,9 +325,7 @@ def serve(args: argparse.Namespace, role: str, make_machine: MachineFactory, rad
 
 def run(args: argparse.Namespace) -> int:
     model = resolve_model(args.model)
-    zone = load_zone(args.config) if args.config is not None else None
-    if zone is not None and zone.zone != args.zone:
-        raise ConfigError(f"--config: {args.config} is zone {zone.zone!r}, --zone is {args.zone!r}")
+    zone = load_zone(args.config, args.zone) if args.config is not None else None
 
     def make(rt: NodeRuntime, a: argparse.Namespace) -> ParticipantMachine:
         # Shares must come from a CSPRNG: os.urandom, not a seeded Generator.

@@ -8,6 +8,8 @@
   ``max_speed_kmh``, ``speed_factor_dev``, ``sigma`` (one SUMO vType and one flow each).
 - ``[participation]``: ``opt_in_rate``, ``compliance_rate`` (per-car Bernoulli draws).
 - ``[coverage]``: ``start_m``, ``end_m`` (the stretch of road the base station covers).
+- ``[[zones]]`` (a corridor, instead of ``[coverage]``): ``id``, ``start_m``, ``end_m`` of each
+  base station's stretch, in order along the road and not overlapping (gaps are allowed).
 - ``[v2v]``: ``range_m``, ``range_spread_m`` (radio ranges, different per car), ``per`` (the
   packet error rate of the V2V hop against distance: ``[[metres, rate], ...]``).
 
@@ -27,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from mpccsas.errors import ConfigError
+from mpccsas.messages import valid_id
 
 _TYPE_ID = re.compile(r"^[A-Za-z][A-Za-z0-9_-]{0,31}$")
 #: SUMO road vehicle classes we accept; a typo here would silently change SUMO's defaults.
@@ -196,6 +199,20 @@ class CoverageConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class ZoneSpan:
+    """One base station's zone of a corridor: its id and the stretch ``[start_m, end_m)`` it covers."""
+
+    id: str
+    start_m: float
+    end_m: float
+
+    def __post_init__(self) -> None:
+        where = f"zones[{self.id!r}]"
+        _require(valid_id(self.id), f"{where}.id", "must be 1..64 chars of [A-Za-z0-9_.-]", self.id)
+        _require(0.0 <= self.start_m < self.end_m, where, "needs 0 <= start_m < end_m", (self.start_m, self.end_m))
+
+
+@dataclass(frozen=True, slots=True)
 class V2VConfig:
     """Car i hears car j within i's radio range: ``range_m`` plus a per-car offset drawn
     uniformly from [-range_spread_m, +range_spread_m] (ranges differ per vehicle)."""
@@ -230,6 +247,9 @@ class HighwayConfig:
     participation: ParticipationConfig = field(default_factory=ParticipationConfig)
     coverage: CoverageConfig = field(default_factory=CoverageConfig)
     v2v: V2VConfig = field(default_factory=V2VConfig)
+    zones: tuple[ZoneSpan, ...] = ()
+    """A corridor's zones in order along the road (empty: one zone, ``coverage``). With zones,
+    ``coverage`` spans from the first zone's start to the last one's end."""
 
     def __post_init__(self) -> None:
         _require(
@@ -238,6 +258,27 @@ class HighwayConfig:
             "must not exceed road.length_m",
             self.coverage.end_m,
         )
+        ids = [z.id for z in self.zones]
+        _require(len(set(ids)) == len(ids), "zones", "ids must be unique", ids)
+        for prev, z in zip(self.zones, self.zones[1:], strict=False):
+            _require(
+                z.start_m >= prev.start_m, f"zones[{z.id!r}].start_m",
+                f"zones must be listed in order along the road: it starts before zone {prev.id!r} ({prev.start_m:g} m)",
+                z.start_m,
+            )  # fmt: skip
+            _require(
+                z.start_m >= prev.end_m, f"zones[{z.id!r}].start_m",
+                f"overlaps zone {prev.id!r}, which covers up to {prev.end_m:g} m (one car, one base station)",
+                z.start_m,
+            )  # fmt: skip
+        if self.zones:
+            last = self.zones[-1]
+            _require(last.end_m <= self.scenario.road.length_m, f"zones[{last.id!r}].end_m",
+                     f"must not exceed road.length_m ({self.scenario.road.length_m:g})", last.end_m)  # fmt: skip
+
+    def spans(self, zone_id: str) -> tuple[ZoneSpan, ...]:
+        """The zones along the road: the corridor's, or the one zone ``zone_id`` covering ``coverage``."""
+        return self.zones or (ZoneSpan(zone_id, self.coverage.start_m, self.coverage.end_m),)
 
 
 # Each TOML key's type. "float" accepts a TOML integer too, but never a bool: TOML has real
@@ -265,6 +306,7 @@ _KEYS: dict[str, dict[str, str]] = {
     "participation": {"opt_in_rate": _FLOAT, "compliance_rate": _FLOAT},
     "coverage": {"start_m": _FLOAT, "end_m": _FLOAT},
     "v2v": {"range_m": _FLOAT, "range_spread_m": _FLOAT, "per": "curve"},
+    "zones": {"id": _STR, "start_m": _FLOAT, "end_m": _FLOAT},
 }
 
 
@@ -319,12 +361,35 @@ def highway_config_from_mapping(data: Mapping[str, Any]) -> HighwayConfig:
         vehicle_types=vehicle_types,
         **_section(data, "simulation"),
     )
+    zones = _zones(data.get("zones"))
+    if zones and "coverage" in data:
+        raise ConfigError("[coverage] and [[zones]]: a corridor gives each zone's stretch in [[zones]]; drop [coverage]")
+    # Their span: min/max, so that a misordered list fails on its order (HighwayConfig's check).
+    coverage = (CoverageConfig(min(z.start_m for z in zones), max(z.end_m for z in zones)) if zones
+                else CoverageConfig(**_section(data, "coverage")))  # fmt: skip
     return HighwayConfig(
         scenario=scenario,
         participation=ParticipationConfig(**_section(data, "participation")),
-        coverage=CoverageConfig(**_section(data, "coverage")),
+        coverage=coverage,
         v2v=V2VConfig(**_section(data, "v2v")),
+        zones=zones,
     )
+
+
+def _zones(raw: object) -> tuple[ZoneSpan, ...]:
+    """``[[zones]]``: each needs ``id``, ``start_m`` and ``end_m``."""
+    if raw is None:
+        return ()
+    if not isinstance(raw, list) or not raw:
+        raise ConfigError("zones must be a non-empty array of tables ([[zones]] with id, start_m, end_m)")
+    spans = []
+    for n, item in enumerate(raw):
+        values = _check_table(item, "zones", f"zones[{n}]")
+        for required in ("id", "start_m", "end_m"):
+            if required not in values:
+                raise ConfigError(f"zones[{n}].{required} is required")
+        spans.append(ZoneSpan(**values))
+    return tuple(spans)
 
 
 def load_highway_config(path: Path) -> HighwayConfig:
@@ -338,3 +403,14 @@ def load_highway_config(path: Path) -> HighwayConfig:
         return highway_config_from_mapping(data)
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from exc
+
+
+def require_zone_count(cfg: HighwayConfig, zones: int, path: Path) -> None:
+    """``--zones K`` must say what the file holds: K zones in ``[[zones]]`` (or 1, for a file
+    with one ``[coverage]``). Raises ConfigError saying which file to take instead."""
+    have = len(cfg.zones) or 1
+    if zones < 1:
+        raise ConfigError(f"--zones: must be >= 1, got {zones}")
+    if zones != have:
+        hint = "configs/highway.toml" if zones == 1 else "a corridor file with as many [[zones]] (configs/corridor.toml)"
+        raise ConfigError(f"--zones {zones}: {path} has {have} zone{'s' if have > 1 else ''}; use {hint}")
