@@ -363,7 +363,7 @@ def highway_config_from_mapping(data: Mapping[str, Any]) -> HighwayConfig:
     )
     zones = _zones(data.get("zones"))
     if zones and "coverage" in data:
-        raise ConfigError("[coverage] and [[zones]]: a corridor gives each zone's stretch in [[zones]]; drop [coverage]")
+        raise ConfigError("[coverage] and [[zones]]: a corridor has each zone's stretch in [[zones]]; drop [coverage]")
     # Their span: min/max, so that a misordered list fails on its order (HighwayConfig's check).
     coverage = (CoverageConfig(min(z.start_m for z in zones), max(z.end_m for z in zones)) if zones
                 else CoverageConfig(**_section(data, "coverage")))  # fmt: skip
@@ -412,5 +412,5 @@ def require_zone_count(cfg: HighwayConfig, zones: int, path: Path) -> None:
     if zones < 1:
         raise ConfigError(f"--zones: must be >= 1, got {zones}")
     if zones != have:
-        hint = "configs/highway.toml" if zones == 1 else "a corridor file with as many [[zones]] (configs/corridor.toml)"
+        hint = "configs/highway.toml" if zones == 1 else "a corridor file with as many [[zones]] (corridor.toml)"
         raise ConfigError(f"--zones {zones}: {path} has {have} zone{'s' if have > 1 else ''}; use {hint}")

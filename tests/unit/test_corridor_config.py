@@ -1,4 +1,4 @@
-"""A corridor's config (configs/corridor.toml): [[zones]] in the highway and the zone config,
+"""A corridor's config (corridor.toml): [[zones]] in the highway and the zone config,
 and every rule's error (overlapping or unordered coverage, duplicate ids, --zones mismatch)."""
 
 from __future__ import annotations
