@@ -158,7 +158,7 @@ def corridor_ids(data: dict[str, Any]) -> tuple[str, ...]:
             raise ConfigError(f"zones[{i}].id: must be 1..64 chars of [A-Za-z0-9_.-], got {zid!r}")
     if len(set(ids)) != len(ids):
         raise ConfigError(f"zones: ids must be unique, got {list(ids)}")
-    return ids  # type: ignore[return-value]
+    return ids
 
 
 def parse(data: dict[str, Any], name: str = "<config>", zone_id: str | None = None) -> ZoneConfig:
