@@ -329,10 +329,12 @@ class NodeRuntime:
             self.count("auth", f"{item.tag} from {env.sender}: {exc}", item.payload)
         return None
 
-    def decode_report(self, item: Item, kind: str) -> tuple[str, dict[str, Any]] | None:
-        """Verify a signed report of ``kind`` (nodes/net/reports.py) like :meth:`decode`."""
+    def decode_report(self, item: Item, kind: str, zone: str | None = None) -> tuple[str, dict[str, Any]] | None:
+        """Verify a signed report of ``kind`` (nodes/net/reports.py) like :meth:`decode`; one
+        of another ``zone`` than ours (a corridor's next zone) verifies only as that zone's."""
+        bound = self.zone if zone is None else zone
         return self._decode_body(
-            item, kind, reports.claimed_sender, lambda data: reports.unpack(data, kind, self.zone, self.directory)
+            item, kind, reports.claimed_sender, lambda data: reports.unpack(data, kind, bound, self.directory)
         )
 
     def decode_advice(self, item: Item) -> tuple[str, dict[str, Any]] | None:
@@ -477,15 +479,24 @@ def frame_digest(payload: bytes) -> str:
     return hashlib.blake2b(payload, digest_size=6).hexdigest()
 
 
-def run_loop(rt: NodeRuntime, on_item: Callable[[Item], None], on_tick: Callable[[], float | None]) -> None:
+def run_loop(
+    rt: NodeRuntime,
+    on_item: Callable[[Item], None],
+    on_tick: Callable[[], float | None],
+    *,
+    until: Callable[[], bool] | None = None,
+    stats: bool = True,
+) -> None:
     """The main loop: ``on_tick`` returns how long we may wait for the next item (None: forever).
 
     A handler that raises anything but a stop (SystemExit, KeyboardInterrupt) is a bug: it is
-    logged with the frame's digest, counted as ``internal``, and the loop goes on. When the loop
-    ends (a stop signal) the node prints its counters as an ``EVENT {"event": "stats", ...}`` line.
+    logged with the frame's digest, counted as ``internal``, and the loop goes on. The loop ends
+    on a stop signal, or when ``until()`` turns true (checked after every item and tick: a
+    vehicle's handover). Then, with ``stats``, the node prints its counters as an
+    ``EVENT {"event": "stats", ...}`` line (a node that outlives its runtime prints its own).
     """
     try:
-        while True:
+        while until is None or not until():
             item: Item | None = None
             try:
                 wait = on_tick()
@@ -498,4 +509,5 @@ def run_loop(rt: NodeRuntime, on_item: Callable[[Item], None], on_tick: Callable
                 if n <= LOG_FIRST or n % LOG_EVERY == 0:
                     rt.log.exception("internal error #%d handling %s; going on", n, where)
     finally:
-        lifecycle.event("stats", **rt.stats())
+        if stats:
+            lifecycle.event("stats", **rt.stats())

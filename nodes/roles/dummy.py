@@ -9,6 +9,7 @@ import argparse
 
 from mpccsas.vehicle import DummyMachine, ParticipantMachine
 from nodes.net.runtime import NodeRuntime
+from nodes.roles.topology import RadioTruth
 from nodes.roles.vehicle import add_common, serve
 
 
@@ -17,7 +18,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    def make(rt: NodeRuntime, a: argparse.Namespace) -> ParticipantMachine:
+    def make(rt: NodeRuntime, a: argparse.Namespace, _radio: RadioTruth | None) -> ParticipantMachine:
         return DummyMachine(rt.keys.identity.node_id, a.base_id, rt.keyring)
 
     return serve(args, "dummy", make)

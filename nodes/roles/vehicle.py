@@ -9,25 +9,28 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import logging
 import os
 import random
 import time
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from mpccsas import codec
 from mpccsas.errors import ConfigError, MpccsasError
-from mpccsas.events import Accepted, Advice, Clipped, Output, Refused, Rejected, RoundFailed
+from mpccsas.events import Accepted, Advice, Clipped, Output, Phase, Refused, Rejected, RoundFailed
 from mpccsas.messages import MESSAGE_TYPES, Abort, Announce, GroupKey, Message, Nack, Result, Seat, Share
 from mpccsas.policy import Policy
 from mpccsas.sharing import bytes_source
 from mpccsas.vehicle import ParticipantMachine, VehicleMachine
 from nodes.net import lifecycle, reports, topics, transcript, zconfig
-from nodes.net.keys import load
+from nodes.net.keys import NodeKeys, load
 from nodes.net.runtime import Item, NodeRuntime, run_loop
 from nodes.net.transcript import Transcript
 from nodes.net.zone_config import load as load_zone
+from nodes.roles.handover import Placement, Route, parse_route, routes_by_zone
 from nodes.roles.models import resolve_model
 from nodes.roles.topology import RadioTruth, graph_check
 
@@ -46,7 +49,9 @@ MAX_WAIT_S = 1.0
 """Longest the loop blocks without a message; a stop signal delivered to one of zenoh's
 threads is only acted on when the main thread wakes."""
 
-MachineFactory = Callable[[NodeRuntime, argparse.Namespace], ParticipantMachine]
+MachineFactory = Callable[[NodeRuntime, argparse.Namespace, "RadioTruth | None"], ParticipantMachine]
+"""Builds a zone's machine from its runtime, the node's arguments for that zone, and the zone's
+radio truth (the bridge's signed graph), if the zone's topology has one."""
 V2V_TAGS = frozenset({"share", "groupkey", "nack"})
 """What travels vehicle to vehicle (the radio hop an emulated loss applies to)."""
 
@@ -93,6 +98,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="the zone TOML: its [round] and [policy] are what this vehicle accepts in an announce "
         "(without it: group masks only, at least 3 members, any grid and bound)",
     )
+    parser.add_argument(
+        "--route",
+        action="append",
+        default=[],
+        metavar="ZONE=BASE@EP",
+        help="a corridor zone this vehicle may be handed over to, its base station and its router "
+        "(repeatable; --zone is the first). The vehicle moves when the SUMO bridge's signed positions "
+        "place its car in another of these zones, and opens a session on that zone's router",
+    )
 
 
 class ParticipantNode:
@@ -120,7 +134,10 @@ class ParticipantNode:
         t_wall, until, peers)."""
         self._timeout_s = 2.0
         """The last announce's round timeout (how long a seat may wait for keys: half of it)."""
-        """An announce waiting for its peers' certificates: (announce, sender, t_wall, until, peers)."""
+        self.placement: Placement | None = None
+        """A corridor vehicle's zones (``--route``): where the bridge's positions place its car."""
+        self.move_to: str | None = None
+        """The zone the bridge's positions just placed us in (the loop ends: a handover)."""
         rt.on_admitted = self._on_admitted
 
     def _lost(self, item: Item) -> bool:
@@ -139,6 +156,9 @@ class ParticipantNode:
             return
         if item.tag == "graph":
             self._on_graph(item)
+            return
+        if item.tag == "positions":
+            self._on_positions(item)
             return
         decoded = self.rt.decode(item)
         if decoded is None:
@@ -191,6 +211,24 @@ class ParticipantNode:
         if missing:
             self.rt.log.warning("round %d: no certificate for %s", seat.round_id, missing[:5])
         self.feed(seat, sender, t_wall)
+
+    def _on_positions(self, item: Item) -> None:
+        """Positions of one of our routes' zones, verified as that zone's and only from a
+        certified bridge: they may place us in another zone (see nodes.roles.handover)."""
+        if self.placement is None or self.move_to is not None:
+            return
+        zone = item.key.split("/")[1] if item.key.count("/") == 2 else ""
+        if zone not in self.placement.zones:
+            self.rt.count("handover_zone", f"positions on {item.key}, not one of our routes")
+            return
+        decoded = self.rt.decode_report(item, "positions", zone)
+        if decoded is None:
+            return
+        sender, body = decoded
+        if self.rt.roles.get(sender) != "bridge":
+            self.rt.count("role", f"positions from {sender}, a {self.rt.roles.get(sender)} node")
+            return
+        self.move_to = self.placement.observe(zone, body["epoch"], body["participants"])
 
     def _on_graph(self, item: Item) -> None:
         decoded = self.rt.decode_report(item, "graph")
@@ -278,8 +316,10 @@ class ParticipantNode:
         return wait
 
 
-def serve(args: argparse.Namespace, role: str, make_machine: MachineFactory, radio: RadioTruth | None = None) -> int:
-    """Run a participant node (vehicle or dummy) until SIGTERM/SIGINT."""
+def serve(args: argparse.Namespace, role: str, make_machine: MachineFactory,
+          radio: Callable[[], RadioTruth] | None = None) -> int:  # fmt: skip
+    """Run a participant node (vehicle or dummy) until SIGTERM/SIGINT. A vehicle with
+    ``--route``s runs one zone after another, moving where the bridge's positions place it."""
     log = lifecycle.setup_logging(args.log_level, node=role)
     lifecycle.install_signal_handlers()
 
@@ -287,56 +327,135 @@ def serve(args: argparse.Namespace, role: str, make_machine: MachineFactory, rad
         keys = load(args.key)
         if keys.role != role:
             raise ConfigError(f"--key: {args.key} is a {keys.role} key, not a {role} key")
-        config = zconfig.build_config(zconfig.options_from_args(args, mode="client"))
-        with lifecycle.open_session(config) as session:
-            rt = NodeRuntime(session, args.zone, keys, log)
-            advice_to = tuple(getattr(args, "advice_to", None) or ())
-            node = ParticipantNode(rt, make_machine(rt, args), args.base_id, advice_to)
-            if args.transcript is not None:
-                node.transcript = Transcript(args.transcript)
-                node.machine.transcript = True
-            # No broadcast subscription: the base station's frames for us (our seat, which
-            # carries the announce, and our copy of the outcome) come MAC'd on our seat key.
-            rt.subscribe(topics.share(args.zone, node.me), "share")
-            rt.subscribe(topics.groupkey(args.zone, node.me), "groupkey")
-            rt.subscribe(topics.nack(args.zone, node.me), "nack")
-            rt.subscribe(topics.seat(args.zone, node.me), "seat")
-            node.v2v_loss = args.v2v_loss
-            if radio is not None:
-                node.radio = radio
-                rt.subscribe(topics.graph(args.zone), "graph")
-            rt.serve_certificate()
-            rt.request_keys([args.base_id])
-            # The drivers' keys before the check-in: a forked vehicle is a member within a
-            # fraction of a second, and its first advice must not find the key still missing.
-            missing = rt.ensure_keys(advice_to, timeout=DRIVER_KEYS_S)
-            if missing:
-                log.warning("no certificate yet for %s; asking again in the background", missing)
-                rt.request_keys(missing)
-            if role == "vehicle":
-                # After the certificate queryable: whoever sees the token can fetch our key.
-                rt.declare_member_token()
-            lifecycle.ready(role, id=node.me, zone=args.zone)
-            run_loop(rt, node.on_item, node.on_tick)
+        routes = getattr(args, "route", None) or []
+        if not routes:
+            _zone_session(args, role, keys, make_machine, radio, log)
+            return 0
+        by_zone = routes_by_zone([parse_route(r) for r in routes], args.zone)
+        _corridor(args, keys, make_machine, radio, log, by_zone)
         return 0
 
     return lifecycle.run_node(body, log=log)
 
 
+def _corridor(
+    args: argparse.Namespace,
+    keys: NodeKeys,
+    make_machine: MachineFactory,
+    radio: Callable[[], RadioTruth] | None,
+    log: logging.Logger,
+    routes: dict[str, Route],
+) -> None:
+    """One zone session after another, the same key throughout. Leaving a zone closes its
+    session (our member token goes with it, and every subscription: nothing of that zone
+    reaches us any more) and drops the zone's machine, its round included, before the next
+    zone's session opens: a vehicle is in one zone's rounds at a time. Counters add up over the
+    zones and are printed once, at the end."""
+    placement = Placement(keys.identity.node_id, routes, args.zone)
+    totals: dict[str, Counter[str]] = {"rejected": Counter(), "traffic": Counter()}
+    zone, first, handovers = args.zone, True, 0
+    try:
+        while True:
+            route = routes[zone]
+            zargs = argparse.Namespace(**{**vars(args), "zone": zone, "base_id": route.base_id,
+                                          "connect": [route.endpoint]})  # fmt: skip
+            node = _zone_session(zargs, "vehicle", keys, make_machine, radio, log, placement=placement,
+                                 first=first, totals=totals)  # fmt: skip
+            if node is None or node.move_to is None:
+                return
+            handovers += 1
+            lost = node.machine.phase not in (Phase.IDLE, Phase.DONE, Phase.ABORTED)
+            lifecycle.event("handover", **{"from": zone, "to": node.move_to, "epoch": placement.epoch,
+                                           "lost_round": lost, "round": node.machine.round_id})  # fmt: skip
+            zone, first = node.move_to, False
+    finally:
+        lifecycle.event("stats", rejected=dict(totals["rejected"]), traffic=dict(totals["traffic"]),
+                        handovers=handovers, zone=zone)  # fmt: skip
+
+
+def _zone_session(
+    args: argparse.Namespace,
+    role: str,
+    keys: NodeKeys,
+    make_machine: MachineFactory,
+    radio: Callable[[], RadioTruth] | None,
+    log: logging.Logger,
+    *,
+    placement: Placement | None = None,
+    first: bool = True,
+    totals: dict[str, Counter[str]] | None = None,
+) -> ParticipantNode | None:
+    """A session on ``args.connect`` in ``args.zone`` until a stop signal or, with a
+    ``placement``, until the bridge's positions place us in another zone (returns the node)."""
+    config = zconfig.build_config(zconfig.options_from_args(args, mode="client"))
+    node: ParticipantNode | None = None
+    with lifecycle.open_session(config) as session:
+        rt = NodeRuntime(session, args.zone, keys, log)
+        advice_to = tuple(getattr(args, "advice_to", None) or ())
+        truth = radio() if radio is not None else None
+        node = ParticipantNode(rt, make_machine(rt, args, truth), args.base_id, advice_to)
+        if args.transcript is not None:
+            node.transcript = Transcript(args.transcript)
+            node.machine.transcript = True
+        # No broadcast subscription: the base station's frames for us (our seat, which
+        # carries the announce, and our copy of the outcome) come MAC'd on our seat key.
+        rt.subscribe(topics.share(args.zone, node.me), "share")
+        rt.subscribe(topics.groupkey(args.zone, node.me), "groupkey")
+        rt.subscribe(topics.nack(args.zone, node.me), "nack")
+        rt.subscribe(topics.seat(args.zone, node.me), "seat")
+        node.v2v_loss = args.v2v_loss
+        if truth is not None:
+            node.radio = truth
+            rt.subscribe(topics.graph(args.zone), "graph")
+        if placement is not None:
+            node.placement = placement
+            for zone in sorted(placement.zones):
+                rt.subscribe(topics.positions(zone), "positions")
+            rt.request_keys(["bridge"])  # whose positions move us; any certified bridge's count
+        rt.serve_certificate()
+        rt.request_keys([args.base_id])
+        # The drivers' keys before the check-in: a forked vehicle is a member within a
+        # fraction of a second, and its first advice must not find the key still missing.
+        missing = rt.ensure_keys(advice_to, timeout=DRIVER_KEYS_S)
+        if missing:
+            log.warning("no certificate yet for %s; asking again in the background", missing)
+            rt.request_keys(missing)
+        if role == "vehicle":
+            # After the certificate queryable: whoever sees the token can fetch our key.
+            rt.declare_member_token()
+        if first:
+            lifecycle.ready(role, id=node.me, zone=args.zone)
+        else:
+            lifecycle.event("zone", zone=args.zone, base=args.base_id)
+        try:
+            run_loop(rt, node.on_item, node.on_tick, until=lambda: node is not None and node.move_to is not None,
+                     stats=totals is None)  # fmt: skip
+        finally:
+            if totals is not None:
+                totals["rejected"].update(rt.rejected)
+                totals["traffic"].update(rt.traffic.snapshot())
+    return node
+
+
 def run(args: argparse.Namespace) -> int:
     model = resolve_model(args.model)
     zone = load_zone(args.config, args.zone) if args.config is not None else None
+    for route in args.route:  # every zone a corridor vehicle may reach: checked before it starts
+        target = parse_route(route).zone
+        if args.config is None:
+            raise ConfigError("--route: a corridor vehicle needs --config (each zone's [round] and [policy])")
+        load_zone(args.config, target)
+    me = load(args.key).identity.node_id
 
-    def make(rt: NodeRuntime, a: argparse.Namespace) -> ParticipantMachine:
+    def make(rt: NodeRuntime, a: argparse.Namespace, truth: RadioTruth | None) -> ParticipantMachine:
         # Shares must come from a CSPRNG: os.urandom, not a seeded Generator.
         draw = bytes_source(os.urandom)
-        me = rt.keys.identity.node_id
-        check = radio.check if radio is not None else (graph_check(zone.graph, me) if zone is not None else None)
-        policy = Policy() if zone is None else zone.vehicle_policy(check)
+        here = load_zone(a.config, a.zone) if a.config is not None else None
+        check = truth.check if truth is not None else (graph_check(here.graph, me) if here is not None else None)
+        policy = Policy() if here is None else here.vehicle_policy(check)
         return VehicleMachine(me, a.base_id, model, rt.keyring, draw, policy=policy)
 
-    # The bridge topology's truth is the bridge's signed radio graph; the vehicle's id is its key's.
-    radio = (
-        RadioTruth(load(args.key).identity.node_id) if zone is not None and zone.graph.topology == "bridge" else None
-    )
-    return serve(args, "vehicle", make, radio)
+    # The bridge topology's truth is the bridge's signed radio graph, a fresh one in every zone
+    # (a zone's graph says nothing about the next); the vehicle's id is its key's.
+    bridge_topology = zone is not None and zone.graph.topology == "bridge"
+    return serve(args, "vehicle", make, (lambda: RadioTruth(me)) if bridge_topology else None)

@@ -57,7 +57,7 @@ def _cheat(argv: list[str]) -> int:
     model = resolve_model(args.model)
     cls = Withholder if args.mode == "withhold" else Liar
 
-    def make(rt: NodeRuntime, a: argparse.Namespace) -> VehicleMachine:
+    def make(rt: NodeRuntime, a: argparse.Namespace, _radio: object) -> VehicleMachine:
         return cls(rt.keys.identity.node_id, a.base_id, model, rt.keyring, bytes_source(os.urandom))
 
     return vehicle.serve(args, "vehicle", make)
