@@ -120,6 +120,8 @@ class Fleet:
     restarts: dict[str, int] = field(default_factory=dict)
     start_method: str = "zygote"
     """``zygote`` (fork each node from one pre-imported parent) or ``spawn`` (see nodes.launch.starter)."""
+    services: set[str] = field(default_factory=lambda: {BASE_ID, DUMMY_ID})
+    """The base stations and dummies (stopped after the vehicles)."""
 
     def __post_init__(self) -> None:
         self.provisioner = keyfiles.Provisioner(self.out / "keys")
@@ -129,9 +131,9 @@ class Fleet:
         self.starter = Starter(self.logs / "zygote.log", method=self.start_method, label=str(self.out), env=self.env)
 
     # ---------------------------------------------------------------- processes
-    def _common(self, key: Path) -> list[str]:
+    def _common(self, key: Path, connect: list[str] | None = None) -> list[str]:
         args = ["--key", str(key), "--log-level", self.log_level]
-        for ep in self.connect:
+        for ep in self.connect if connect is None else connect:
             args += ["--connect", ep]
         return args
 
@@ -186,22 +188,49 @@ class Fleet:
     def _transcript(self, node_id: str) -> list[str]:
         return ["--transcript", str(self.out / "transcripts" / f"{node_id}.jsonl")] if self.transcripts else []
 
-    def start_services(self, min_members: int, extra_base_args: tuple[str, ...] = ()) -> None:
-        dummy_key = self.provisioner.issue(DUMMY_ID, "dummy")
-        base_key = self.provisioner.issue(BASE_ID, "base")
+    def start_services(
+        self,
+        min_members: int,
+        extra_base_args: tuple[str, ...] = (),
+        *,
+        zone: ZoneConfig | None = None,
+        ids: tuple[str, str] = (BASE_ID, DUMMY_ID),
+        connect: list[str] | None = None,
+    ) -> None:
+        """Start the dummy, then the base station, and wait for both. A corridor starts each
+        zone's pair this way: that ``zone`` (of the fleet's config file), their ``ids`` (base,
+        dummy) and their zone's router (``connect``)."""
+        zone = zone or self.zone
+        base_id, dummy_id = ids
+        dummy_key = self.provisioner.issue(dummy_id, "dummy")
+        base_key = self.provisioner.issue(base_id, "base")
         self._spawn(
-            DUMMY_ID,
-            ["dummy", *self._common(dummy_key), "--zone", self.zone.zone, "--base-id", BASE_ID, *self._radio()],
+            dummy_id,
+            ["dummy", *self._common(dummy_key, connect), "--zone", zone.zone, "--base-id", base_id, *self._radio()],
         ).wait_ready(READY_TIMEOUT_S)
         self.started_counts["dummy"] += 1
-        base_args = ["base", *self._common(base_key), "--config", str(self.config_path), "--dummy-id", DUMMY_ID,
-                     "--period", str(self.period_s), "--min-members", str(min_members), *extra_base_args,
-                     *self._transcript(BASE_ID)]  # fmt: skip
-        self._spawn(BASE_ID, base_args).wait_ready(READY_TIMEOUT_S)
+        which = ("--zone", zone.zone) if zone.corridor else ()
+        base_args = ["base", *self._common(base_key, connect), "--config", str(self.config_path), *which,
+                     "--dummy-id", dummy_id, "--period", str(self.period_s), "--min-members", str(min_members),
+                     *extra_base_args, *self._transcript(base_id)]  # fmt: skip
+        self._spawn(base_id, base_args).wait_ready(READY_TIMEOUT_S)
         self.started_counts["base"] += 1
+        self.services.update(ids)
 
-    def add_vehicle(self, vehicle_id: str, model: str, *, wait: bool = True) -> Proc:
-        """Start one vehicle process (provisioning its key); optionally wait until it is ready."""
+    def add_vehicle(
+        self,
+        vehicle_id: str,
+        model: str,
+        *,
+        wait: bool = True,
+        zone: str | None = None,
+        base_id: str = BASE_ID,
+        connect: list[str] | None = None,
+        routes: tuple[str, ...] = (),
+    ) -> Proc:
+        """Start one vehicle process (provisioning its key); optionally wait until it is ready.
+        A corridor's vehicle starts in ``zone`` (its ``base_id``, its router at ``connect``) and
+        may be handed over along ``routes`` (``ZONE=BASE@EP``, see nodes.roles.handover)."""
         if vehicle_id in self.procs and self.procs[vehicle_id].returncode is None:
             raise ConfigError(f"vehicle {vehicle_id} is already running")
         self.models[vehicle_id] = resolve_model(model)
@@ -211,11 +240,12 @@ class Fleet:
             vehicle_id,
             [
                 "vehicle",
-                *self._common(key),
+                *self._common(key, connect),
                 "--zone",
-                self.zone.zone,
+                zone or self.zone.zone,
                 "--base-id",
-                BASE_ID,
+                base_id,
+                *(arg for route in routes for arg in ("--route", route)),
                 "--model",
                 model,
                 "--config",
@@ -259,12 +289,12 @@ class Fleet:
     def stop(self) -> None:
         """Stop every process this fleet started (SIGTERM, then SIGKILL). Safe to call twice."""
         self._expected_exit.update(self.procs)
-        vehicles = [proc for name, proc in self.procs.items() if name not in (BASE_ID, DUMMY_ID)]
+        vehicles = [proc for name, proc in self.procs.items() if name not in self.services]
         for proc in vehicles:
             proc.terminate()  # all at once: they exit in parallel, then each is reaped
         for proc in vehicles:
             proc.stop(timeout=5.0)
-        for name in (BASE_ID, DUMMY_ID):
+        for name in sorted(self.services):
             if name in self.procs:
                 self.procs[name].stop(timeout=5.0)
         self.starter.close()

@@ -372,16 +372,19 @@ class RouterStartError(MpccsasError):
 
 
 @contextlib.contextmanager
-def embedded_router(log_dir: Path, *, name: str = "router") -> Iterator[tuple[str, Proc]]:
+def embedded_router(log_dir: Path, *, name: str = "router", connect: Sequence[str] = ()) -> Iterator[tuple[str, Proc]]:
     """Run a router as a child on a free port of 127.0.0.1; yield ``(endpoint, proc)``; stop it.
 
-    The one way the demo and the benchmarks start their own router. A port found free can be
+    The one way the demo and the benchmarks start their own router; with ``connect`` it meshes
+    with the routers there (a corridor's zone k connects to zone k-1). A port found free can be
     taken before the router binds it, so a router that exits with "cannot listen" is retried on
     a fresh port. Raises RouterStartError if no attempt becomes ready.
     """
     for attempt in range(EMBEDDED_ATTEMPTS):
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         argv = [sys.executable, "-m", "nodes.cli", "router", "--listen", endpoint, "--log-level", "WARNING"]
+        for peer in connect:
+            argv += ["--connect", peer]
         proc = spawn(argv, f"{name}-{attempt}", stderr_path=log_dir / f"{name}.log")
         try:
             proc.wait_ready(EMBEDDED_READY_S)
