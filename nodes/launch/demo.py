@@ -32,7 +32,7 @@ from nodes.net.runtime import Item, NodeRuntime
 from nodes.net.zone_config import load as load_zone
 from nodes.roles.models import resolve_model
 from nodes.roles.observer import Observer
-from nodes.sumo.highway_config import HighwayConfig, load_highway_config
+from nodes.sumo.highway_config import HighwayConfig, load_highway_config, require_zone_count
 
 DEFAULT_DURATION_S = 300.0
 BRIDGE_ID = "bridge"
@@ -43,7 +43,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=DEFAULT_DURATION_S,
                         help=f"simulated seconds (default {DEFAULT_DURATION_S:.0f})")  # fmt: skip
     parser.add_argument("--seed", type=int, default=None, help="SUMO and participation seed (default: config)")
-    parser.add_argument("--config", type=Path, default=Path("configs/highway.toml"), help="highway TOML")
+    parser.add_argument("--config", type=Path, default=None,
+                        help="highway TOML (default configs/highway.toml; --zones 3: corridor.toml)")  # fmt: skip
+    parser.add_argument("--zones", type=int, default=1, metavar="K",
+                        help="base stations along the road, each with its own router (default 1; the config must "
+                        "have as many: configs/corridor.toml has 3)")  # fmt: skip
     parser.add_argument("--realtime", action="store_true", help="step SUMO on the wall clock, not in lockstep")
     parser.add_argument(
         "--compare",
@@ -118,14 +122,21 @@ class Launcher:
 
 def run(args: argparse.Namespace) -> int:
     log = lifecycle.setup_logging(args.log_level, node="demo")
+    if args.config is None:
+        args.config = Path("configs/highway.toml" if args.zones == 1 else "configs/corridor.toml")
     cfg = load_highway_config(args.config)
-    zone = load_zone(args.config)
-    if zone.graph.topology != "bridge":
-        raise ConfigError(f"{args.config}: graph.topology must be 'bridge' for the demo")
+    require_zone_count(cfg, args.zones, args.config)
     if not args.duration > 0:
         raise ConfigError(f"--duration: must be > 0, got {args.duration}")
     if not 0 < args.static_limit <= 250:
         raise ConfigError(f"--static-limit: must be a speed in (0, 250] km/h, got {args.static_limit}")
+    if cfg.zones:
+        from nodes.launch import corridor  # here, not at the top: it imports this module
+
+        return corridor.run(args, cfg, log)
+    zone = load_zone(args.config)
+    if zone.graph.topology != "bridge":
+        raise ConfigError(f"{args.config}: graph.topology must be 'bridge' for the demo")
     seed = cfg.scenario.seed if args.seed is None else args.seed
     out: Path = args.out
     logs = out / "logs"

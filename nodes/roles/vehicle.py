@@ -363,10 +363,12 @@ def _corridor(
                                  first=first, totals=totals)  # fmt: skip
             if node is None or node.move_to is None:
                 return
+            closed_at = time.time()
             handovers += 1
             lost = node.machine.phase not in (Phase.IDLE, Phase.DONE, Phase.ABORTED)
             lifecycle.event("handover", **{"from": zone, "to": node.move_to, "epoch": placement.epoch,
-                                           "lost_round": lost, "round": node.machine.round_id})  # fmt: skip
+                                           "lost_round": lost, "round": node.machine.round_id,
+                                           "t": closed_at})  # fmt: skip
             zone, first = node.move_to, False
     finally:
         lifecycle.event("stats", rejected=dict(totals["rejected"]), traffic=dict(totals["traffic"]),
@@ -426,7 +428,8 @@ def _zone_session(
         if first:
             lifecycle.ready(role, id=node.me, zone=args.zone)
         else:
-            lifecycle.event("zone", zone=args.zone, base=args.base_id)
+            # In the new zone, token declared: ``t`` against the handover's (the old session closed).
+            lifecycle.event("zone", zone=args.zone, base=args.base_id, t=time.time())
         try:
             run_loop(rt, node.on_item, node.on_tick, until=lambda: node is not None and node.move_to is not None,
                      stats=totals is None)  # fmt: skip

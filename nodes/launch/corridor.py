@@ -1,0 +1,298 @@
+"""`mpccsas demo --zones K`: the closed-loop demo on a motorway corridor of K zones.
+
+Each zone of the config's ``[[zones]]`` (configs/corridor.toml) is a roadside unit: its own
+router, base station ``base-<zone>`` and dummy ``dummy-<zone>``, its own rounds, masks and group
+keys on ``mpccsas/<zone>/``. Router k connects to router k-1 (a chain: zone traffic between
+non-neighbours crosses every router between them). Each zone's base and dummy are clients of
+their zone's router; the SUMO bridge and this launcher are clients of the first zone's router and
+reach the others through the mesh.
+
+A car gets one vehicle process, with one key, for the whole corridor: the launcher starts it
+when the car first becomes a participant of any zone, in that zone, with every zone's route
+(``--route ZONE=BASE@EP``), and stops it when the car is a participant of none. In between the
+vehicle moves by itself, from the bridge's signed positions (nodes/roles/handover.py): it
+closes its session on zone A's router and opens one on zone B's. The launcher decides
+nothing about zones after the start; it only counts, from the same positions, the handovers
+that should happen, and reads the vehicles' own ``handover`` events.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+from mpccsas.emissions import CostModel
+from mpccsas.errors import ConfigError, MpccsasError
+from nodes.launch import demo_compare
+from nodes.launch.corridor_report import build_corridor_report, draw_corridor_plots, handover_events
+from nodes.launch.demo import BRIDGE_ID, _compare, _run_child, type_models
+from nodes.launch.fleet import OBSERVER_ID, Fleet
+from nodes.launch.procs import Proc, embedded_router, spawn
+from nodes.net import lifecycle, topics, zconfig
+from nodes.net.output import console, write_json
+from nodes.net.runtime import Item, NodeRuntime
+from nodes.net.zone_config import ZoneConfig, station_ids
+from nodes.net.zone_config import load as load_zone
+from nodes.roles.models import resolve_model
+from nodes.roles.observer import Observer, RoundView
+from nodes.sumo.highway_config import HighwayConfig
+
+IDLE_WAIT_S = 0.05
+"""How long the loop blocks on the first zone's inbox when no zone had anything."""
+
+
+@dataclass
+class ZoneLink:
+    """One zone as the launcher sees it: its config, router, station ids and observer."""
+
+    config: ZoneConfig
+    endpoint: str
+    rt: NodeRuntime | None = None
+    observer: Observer | None = None
+
+    @property
+    def id(self) -> str:
+        return self.config.zone
+
+    @property
+    def base_id(self) -> str:
+        return station_ids(self.id)[0]
+
+    @property
+    def route(self) -> str:
+        return f"{self.id}={self.base_id}@{self.endpoint}"
+
+
+@dataclass
+class CorridorLauncher:
+    """One vehicle process per participating car for the whole corridor, from the positions
+    of every zone of one epoch at a time (a car moving from A to B leaves A's list and enters
+    B's in the same epoch: decided per zone, it would be stopped and started again)."""
+
+    fleet: Fleet
+    models: dict[str, str]
+    zones: list[ZoneLink]
+    running: set[str] = field(default_factory=set)
+    car_type: dict[str, str] = field(default_factory=dict)
+    car_zone: dict[str, str] = field(default_factory=dict)
+    handovers_seen: int = 0
+    """Zone changes of running cars in the bridge's positions: what the vehicles should do."""
+    epoch: int = 0
+    sim_t: float = 0.0
+    _pending: dict[int, dict[str, dict[str, str]]] = field(default_factory=dict)
+
+    def on_positions(self, link: ZoneLink, item: Item) -> None:
+        assert link.rt is not None
+        decoded = link.rt.decode_report(item, "positions")
+        if decoded is None:
+            return
+        sender, body = decoded
+        if link.rt.roles.get(sender) != "bridge":
+            link.rt.count("role", f"positions from {sender}")
+            return
+        epoch = body["epoch"]
+        if epoch <= self.epoch:
+            return
+        self.sim_t = max(self.sim_t, float(body.get("t", self.sim_t)))
+        got = self._pending.setdefault(epoch, {})
+        got[link.id] = {v: t for v, t in body["participants"].items() if t in self.models}
+        if len(got) == len(self.zones):
+            placed = self._pending.pop(epoch)
+            for older in [e for e in self._pending if e < epoch]:
+                del self._pending[older]  # an epoch a zone's frame never completed: superseded
+            self._apply(epoch, placed)
+
+    def _apply(self, epoch: int, placed: dict[str, dict[str, str]]) -> None:
+        self.epoch = epoch
+        where = {v: z.id for z in self.zones for v in placed.get(z.id, {})}
+        types = {v: t for per_zone in placed.values() for v, t in per_zone.items()}
+        for vid in sorted(set(where) - self.running):
+            link = next(z for z in self.zones if z.id == where[vid])
+            self.car_type[vid] = types[vid]
+            self.fleet.add_vehicle(vid, self.models[types[vid]], wait=False, zone=link.id, base_id=link.base_id,
+                                   connect=[link.endpoint], routes=tuple(z.route for z in self.zones))  # fmt: skip
+            self.running.add(vid)
+        for vid in sorted(self.running - set(where)):
+            self.fleet.retire_vehicle(vid)
+            self.running.discard(vid)
+            self.car_zone.pop(vid, None)
+        for vid, zone in where.items():
+            if self.car_zone.get(vid, zone) != zone:
+                self.handovers_seen += 1
+            self.car_zone[vid] = zone
+
+
+def run(args: argparse.Namespace, cfg: HighwayConfig, log: logging.Logger) -> int:
+    """The corridor demo (``args`` as parsed by nodes.launch.demo, ``cfg`` with ``[[zones]]``)."""
+    zones = [load_zone(args.config, span.id) for span in cfg.zones]
+    if zones[0].graph.topology != "bridge":
+        raise ConfigError(f"{args.config}: graph.topology must be 'bridge' for the demo")
+    seed = cfg.scenario.seed if args.seed is None else args.seed
+    out: Path = args.out
+    logs = out / "logs"
+    try:
+        logs.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out: cannot write to {out}: {exc.strerror}") from exc
+    t0 = time.monotonic()
+    models = type_models(cfg)
+    with console.status("computing the emission curves of the vehicle classes (SUMO emissionsMap)"):
+        cost_models: dict[str, CostModel] = {t: resolve_model(m) for t, m in models.items()}
+    steps = round(args.duration / cfg.scenario.step_length_s)
+    common = ["--config", str(args.config), "--duration", str(args.duration), "--seed", str(seed),
+              "--cache", str(out / "scenario-cache")]  # fmt: skip
+    lifecycle.install_signal_handlers()
+    try:
+        with contextlib.ExitStack() as stack:  # unwinds last-started first: bridge, fleet, routers
+            with console.status(f"baseline: {args.duration:.0f} s of traffic with no advice"):
+                _run_child(["bridge", *common, "--no-advice", "--out", str(out / "baseline.json")],
+                           "bridge-baseline", logs, 600)  # fmt: skip
+            links: list[ZoneLink] = []
+            with console.status(f"starting {len(zones)} meshed routers"):
+                for zone in zones:
+                    mesh = [links[-1].endpoint] if links else []
+                    endpoint, _ = stack.enter_context(embedded_router(logs, name=f"router-{zone.zone}", connect=mesh))
+                    links.append(ZoneLink(zone, endpoint))
+            fleet = Fleet(zones[0], args.config, [links[0].endpoint], out, zones[0].period_s, args.log_level,
+                          advice_to=(BRIDGE_ID, OBSERVER_ID), start_method=args.start, services=set())  # fmt: skip
+            stack.callback(fleet.stop)
+            schedule = ("--schedule", "period") if args.realtime else ("--schedule", "step")
+            with console.status("starting each zone's base station and dummy"):
+                for link in links:
+                    fleet.start_services(min_members=1, extra_base_args=schedule, zone=link.config,
+                                         ids=station_ids(link.id), connect=[link.endpoint])  # fmt: skip
+            bridge_key = fleet.provisioner.issue(BRIDGE_ID, "bridge")
+            session = stack.enter_context(
+                lifecycle.open_session(zconfig.build_config(zconfig.client_options([links[0].endpoint])))
+            )
+            observer_keys = fleet.observer_keys()
+            for link in links:  # one runtime per zone on the one session: each zone's keys and reports
+                link.rt = NodeRuntime(session, link.id, observer_keys, log)
+                link.observer = Observer(link.rt, link.base_id)
+                link.rt.subscribe(topics.positions(link.id), "positions")
+                link.rt.ensure_keys(station_ids(link.id))
+            launcher = CorridorLauncher(fleet, models, links)
+            bridge_argv = ["bridge", *common, "--key", str(bridge_key), "--connect", links[0].endpoint,
+                           "--out", str(out / "advised.json"), "--log-level", args.log_level]  # fmt: skip
+            if args.realtime:
+                bridge_argv.append("--realtime")
+            bridge = spawn([sys.executable, "-m", "nodes.cli", *bridge_argv], BRIDGE_ID,
+                           stderr_path=logs / "bridge.log")  # fmt: skip
+            stack.callback(bridge.stop)
+            bridge.wait_ready(60)
+            for link in links:
+                assert link.rt is not None
+                link.rt.ensure_keys([BRIDGE_ID])
+            _drive(launcher, bridge, steps)
+            code = bridge.wait(30)
+            if code != 0:
+                raise MpccsasError(f"bridge failed ({code}); see {logs / 'bridge.log'}:\n{bridge.stderr_tail(15)}")
+            views: dict[str, dict[int, RoundView]] = {
+                link.id: dict(link.observer.rounds) for link in links if link.observer is not None
+            }
+            car_type = dict(launcher.car_type)
+    except lifecycle.Terminated:
+        console.print("interrupted: stopping every process")
+        return 130
+    baseline = json.loads((out / "baseline.json").read_text())
+    advised = json.loads((out / "advised.json").read_text())
+    compare: list[dict[str, Any]] = []
+    if args.compare:
+        try:
+            compare = _compare(common, baseline, advised, args.static_limit, out, logs)
+        except lifecycle.Terminated:
+            console.print("interrupted: stopping every process")
+            return 130
+    report = build_corridor_report(
+        scenario=str(args.config), cfg=cfg, zones=zones, seed=seed, duration=args.duration, baseline=baseline,
+        advised=advised, views=views, car_type=car_type, cost_models=cost_models, fleet=fleet,
+        wall_s=time.monotonic() - t0, handovers=handover_events(fleet), handovers_seen=launcher.handovers_seen,
+    )  # fmt: skip
+    report["events"] = fleet.events
+    report["v2v"] = fleet.traffic()
+    report["compare"] = compare
+    report["start"] = {"method": fleet.start_method, "forked": fleet.starter.forked, "spawned": fleet.starter.spawned}
+    write_json(out / "report.json", report)
+    plots = draw_corridor_plots(report, baseline, advised, out)
+    if compare:
+        plots.append(demo_compare.plot(compare, out / "compare.png"))
+    _print_summary(report, out, plots)
+    return 0
+
+
+def _drive(launcher: CorridorLauncher, bridge: Proc, steps: int) -> None:
+    """Start/stop vehicles, account every zone's rounds, show progress, until the bridge ends."""
+    links = launcher.zones
+    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[info]}"),
+                  TimeElapsedColumn(), console=console) as progress:  # fmt: skip
+        task = progress.add_task("corridor", total=steps, info="")
+        while bridge.returncode is None:
+            launcher.fleet.watch()  # a vehicle process that dies is an event, not the demo's end
+            got = False
+            for link in links:
+                assert link.rt is not None and link.observer is not None
+                while (item := link.rt.next_item(0.0)) is not None:
+                    got = True
+                    if item.tag == "positions":
+                        launcher.on_positions(link, item)
+                    else:
+                        link.observer.handle(item)
+            if not got:
+                first = links[0]
+                assert first.rt is not None and first.observer is not None
+                item = first.rt.next_item(IDLE_WAIT_S)
+                if item is not None:
+                    if item.tag == "positions":
+                        launcher.on_positions(first, item)
+                    else:
+                        first.observer.handle(item)
+                continue
+            ok = [sum(1 for v in link.observer.rounds.values() if v.report and v.report["status"] == "ok")
+                  for link in links if link.observer is not None]  # fmt: skip
+            info = (f"t={launcher.sim_t:.0f}s vehicles={len(launcher.running)} rounds ok "
+                    f"{'/'.join(map(str, ok))} handovers={launcher.handovers_seen}")  # fmt: skip
+            progress.update(task, completed=launcher.epoch, info=info)
+
+
+def _fmt(value: float | None, spec: str) -> str:
+    return "n/a" if value is None else format(value, spec)
+
+
+def _print_summary(report: dict[str, Any], out: Path, plots: list[Path]) -> None:
+    co2, tt, lat = report["co2"], report["travel_time"], report["latency_ms"]
+    console.print(
+        f"[bold]CO2[/bold] {_fmt(co2['baseline_g_per_km'], '.1f')} -> {_fmt(co2['advised_g_per_km'], '.1f')} g/km "
+        f"({_fmt(co2['saving_pct'], '.1f')}% saved) over the corridor; mean travel time of completed trips "
+        f"{_fmt(tt['baseline_s'], '.0f')} -> {_fmt(tt['advised_s'], '.0f')} s"
+    )
+    console.print(
+        f"rounds {report['rounds']['completed']} ok / {report['rounds']['aborted']} aborted in "
+        f"{len(report['zones'])} zones, latency p50 {lat['p50']:.1f} ms p99 {lat['p99']:.1f} ms; vehicles checked "
+        f"in {report['vehicles']['checked_in']}; handovers {report['handovers']} "
+        f"({report['handovers_lost_round']} left a round unfinished; {report['handovers_seen']} in the positions)"
+    )
+    for z in report["zones"]:
+        zl, zc = z["latency_ms"], z["co2"]
+        console.print(
+            f"  zone {z['id']:<8} {z['start_m']:>6.0f}-{z['end_m']:<6.0f} m: rounds {z['rounds']['completed']} ok / "
+            f"{z['rounds']['aborted']} aborted, members max {z['members_max']}, latency p50 {zl['p50']:.1f} ms "
+            f"p99 {zl['p99']:.1f} ms, CO2 {_fmt(zc['baseline_g_per_km'], '.1f')} -> "
+            f"{_fmt(zc['advised_g_per_km'], '.1f')} g/km ({_fmt(zc['saving_pct'], '+.1f')}% saved)"
+        )
+    for row in report.get("compare", []):
+        saving, cost = row["co2_saving_pct"], row["travel_time_cost_pct"]
+        console.print(
+            f"  {row['name']:<46} CO2 {_fmt(row['co2_g_per_km'], '.1f')} g/km ({_fmt(saving, '+.1f')}% saved), "
+            f"travel time {_fmt(row['travel_time_s'], '.0f')} s ({_fmt(cost, '+.1f')}%), "
+            f"{_fmt(row['throughput_veh_per_h'], '.0f')} trips/h"
+        )
+    console.print(f"wrote {out / 'report.json'} and {len(plots)} plots in {report['wall_s']:.0f} s")
