@@ -120,6 +120,14 @@ class Proc:
             with self._cond:
                 self._stderr.append(line.rstrip("\n"))
 
+    def send_line(self, line: str) -> None:
+        """Write one line to the child's stdin (spawned with ``stdin=True``)."""
+        stream = getattr(self.popen, "stdin", None)
+        if stream is None:
+            raise ProcError(f"{self.name}: spawned without a stdin pipe")
+        stream.write(line + "\n")
+        stream.flush()
+
     def stdout_lines(self) -> list[str]:
         """Every stdout line received so far (newline stripped)."""
         with self._cond:
@@ -306,15 +314,17 @@ def spawn(
     *,
     cwd: Path | None = None,
     stderr_path: Path | None = None,
+    stdin: bool = False,
 ) -> Proc:
     """Start ``argv`` as a child in its own process group, its output read by threads.
 
     ``env`` adds to (and overrides) this process's environment; the repository root is put on
     ``PYTHONPATH`` and ``PYTHONUNBUFFERED=1`` is set so that children print line by line. stdin
-    is ``/dev/null``. With ``stderr_path`` the child's stderr is appended to that file. The
-    child runs in ``cwd``, by default the caller's working directory: the relative paths a
-    launcher passes on (``--config configs/...``) mean what they meant to its user, also after a
-    non-editable install, where the package's folder is site-packages.
+    is ``/dev/null`` (with ``stdin``: a pipe, see :meth:`Proc.send_line`). With ``stderr_path``
+    the child's stderr is appended to that file. The child runs in ``cwd``, by default the
+    caller's working directory: the relative paths a launcher passes on (``--config
+    configs/...``) mean what they meant to its user, also after a non-editable install, where
+    the package's folder is site-packages.
     """
     child_env = child_environment(env)
     err: Any = subprocess.PIPE
@@ -323,7 +333,7 @@ def spawn(
         err = stderr_path.open("a")
     popen = subprocess.Popen(
         list(argv),
-        stdin=subprocess.DEVNULL,
+        stdin=subprocess.PIPE if stdin else subprocess.DEVNULL,
         stdout=subprocess.PIPE,
         stderr=err,
         text=True,
@@ -343,9 +353,9 @@ class ProcSet:
     def __init__(self) -> None:
         self._procs: list[Proc] = []
 
-    def spawn(self, argv: Sequence[str], name: str, env: dict[str, str] | None = None) -> Proc:
+    def spawn(self, argv: Sequence[str], name: str, env: dict[str, str] | None = None, *, stdin: bool = False) -> Proc:
         """:func:`spawn` and remember the child."""
-        proc = spawn(argv, name, env)
+        proc = spawn(argv, name, env, stdin=stdin)
         self._procs.append(proc)
         return proc
 

@@ -21,7 +21,6 @@ import argparse
 import contextlib
 import io
 import json
-import os
 import re
 import shlex
 import shutil
@@ -41,6 +40,7 @@ from nodes.net import keys as keyfiles
 from nodes.net import topics, zconfig
 from nodes.net.zone_config import load as load_zone
 from tests.integration.conftest import Router, start_router
+from tests.integration.netns import netns_lab
 from tests.integration.procs import Proc, ProcError, ProcSet, free_port, python_argv
 
 pytestmark = pytest.mark.integration
@@ -796,46 +796,14 @@ class NetnsPair:
         return ["ip", "netns", "exec", ns, *argv]
 
 
-def _ip(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=30)
-
-
 @pytest.fixture
 def netns_pair(procs: ProcSet) -> Iterator[NetnsPair]:
     """Two network namespaces joined by a veth pair (a private /30 that exists only between
     them). Removed at teardown, after every process started in them is stopped."""
-    if shutil.which("ip") is None:
-        pytest.skip("the ip command (iproute2) is not installed")
-    if os.geteuid() != 0:
-        pytest.skip("network namespaces need root")
-    tag = f"mpx{os.getpid() % 100000}"
-    pair = NetnsPair(f"{tag}-r", f"{tag}-c", "10.251.7.1", "10.251.7.2")
-    created: list[str] = []
-    try:
-        for ns in (pair.router_ns, pair.client_ns):
-            res = _ip("netns", "add", ns)
-            if res.returncode != 0:
-                pytest.skip(f"cannot create a network namespace: {res.stderr.strip()}")
-            created.append(ns)
-        steps = [
-            ("link", "add", f"{tag}r", "type", "veth", "peer", "name", f"{tag}c"),
-            ("link", "set", f"{tag}r", "netns", pair.router_ns),
-            ("link", "set", f"{tag}c", "netns", pair.client_ns),
-            ("-n", pair.router_ns, "addr", "add", f"{pair.router_ip}/30", "dev", f"{tag}r"),
-            ("-n", pair.client_ns, "addr", "add", f"{pair.client_ip}/30", "dev", f"{tag}c"),
-            ("-n", pair.router_ns, "link", "set", f"{tag}r", "up"),
-            ("-n", pair.client_ns, "link", "set", f"{tag}c", "up"),
-            ("-n", pair.router_ns, "link", "set", "lo", "up"),
-            ("-n", pair.client_ns, "link", "set", "lo", "up"),
-        ]
-        for step in steps:
-            res = _ip(*step)
-            assert res.returncode == 0, f"ip {' '.join(step)}: {res.stderr}"
+    with netns_lab(procs, "mpx") as lab:
+        pair = NetnsPair(lab.add("r"), lab.add("c"), "10.251.7.1", "10.251.7.2")
+        lab.link(pair.router_ns, pair.router_ip, pair.client_ns, pair.client_ip)
         yield pair
-    finally:
-        procs.stop_all()
-        for ns in created:
-            _ip("netns", "del", ns)  # deleting a namespace removes its end of the veth pair too
 
 
 @pytest.mark.timeout(120)
