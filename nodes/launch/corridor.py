@@ -286,7 +286,7 @@ def _print_summary(report: dict[str, Any], out: Path, plots: list[Path]) -> None
             f"  zone {z['id']:<8} {z['start_m']:>6.0f}-{z['end_m']:<6.0f} m: rounds {z['rounds']['completed']} ok / "
             f"{z['rounds']['aborted']} aborted, members max {z['members_max']}, latency p50 {zl['p50']:.1f} ms "
             f"p99 {zl['p99']:.1f} ms, CO2 {_fmt(zc['baseline_g_per_km'], '.1f')} -> "
-            f"{_fmt(zc['advised_g_per_km'], '.1f')} g/km ({_fmt(zc['saving_pct'], '+.1f')}% saved)"
+            f"{_fmt(zc['advised_g_per_km'], '.1f')} g/km ({_fmt(zc['saving_pct'], '.1f')}% saved)"
         )
     for row in report.get("compare", []):
         saving, cost = row["co2_saving_pct"], row["travel_time_cost_pct"]

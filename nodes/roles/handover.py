@@ -33,7 +33,7 @@ class Route:
 
 
 def parse_route(text: str) -> Route:
-    """``ZONE=BASE@ENDPOINT`` (e.g. ``km3=base-km3@tcp/10.0.3.1:7447``). Raises ConfigError."""
+    """``ZONE=BASE@ENDPOINT`` (e.g. ``rsu2=base-rsu2@tcp/10.0.2.1:7447``). Raises ConfigError."""
     zone, eq, rest = text.partition("=")
     base_id, at, endpoint = rest.partition("@")
     if not (eq and at and valid_id(zone) and valid_id(base_id)):

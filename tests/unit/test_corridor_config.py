@@ -32,7 +32,7 @@ def with_zones(*zones: tuple[str, float, float]) -> dict[str, Any]:
 
 def test_shipped_corridor_has_three_zones_one_after_another() -> None:
     cfg = load_highway_config(CORRIDOR)
-    assert [z.id for z in cfg.zones] == ["km1", "km3", "km6"]
+    assert [z.id for z in cfg.zones] == ["rsu1", "rsu2", "rsu3"]
     assert all(a.end_m <= b.start_m for a, b in zip(cfg.zones, cfg.zones[1:], strict=False))
     assert (cfg.coverage.start_m, cfg.coverage.end_m) == (cfg.zones[0].start_m, cfg.zones[-1].end_m)
     assert cfg.spans("ignored") == cfg.zones
@@ -41,11 +41,11 @@ def test_shipped_corridor_has_three_zones_one_after_another() -> None:
 
 def test_each_zone_of_the_corridor_is_its_own_zone_config() -> None:
     data = corridor_data()
-    zones = [parse(data, "corridor", z) for z in ("km1", "km3", "km6")]
-    assert [z.zone for z in zones] == ["km1", "km3", "km6"]
-    assert all(z.corridor == ("km1", "km3", "km6") for z in zones)
+    zones = [parse(data, "corridor", z) for z in ("rsu1", "rsu2", "rsu3")]
+    assert [z.zone for z in zones] == ["rsu1", "rsu2", "rsu3"]
+    assert all(z.corridor == ("rsu1", "rsu2", "rsu3") for z in zones)
     assert len({z.round.grid for z in zones}) == 1  # the same [round] everywhere
-    assert station_ids("km3") == ("base-km3", "dummy-km3")
+    assert station_ids("rsu2") == ("base-rsu2", "dummy-rsu2")
 
 
 def test_one_zone_files_stay_one_zone() -> None:
@@ -93,17 +93,17 @@ def test_malformed_zone_tables_are_config_errors(edit: Any, message: str) -> Non
 
 def test_zone_config_needs_a_zone_of_the_corridor() -> None:
     data = corridor_data()
-    with pytest.raises(ConfigError, match=r"corridor of zones \['km1', 'km3', 'km6'\]: name one"):
+    with pytest.raises(ConfigError, match=r"corridor of zones \['rsu1', 'rsu2', 'rsu3'\]: name one"):
         parse(data, "corridor")
-    with pytest.raises(ConfigError, match="'km9' is not a zone of corridor"):
-        parse(data, "corridor", "km9")
-    data["zone"]["id"] = "km1"
+    with pytest.raises(ConfigError, match="'rsu9' is not a zone of corridor"):
+        parse(data, "corridor", "rsu9")
+    data["zone"]["id"] = "rsu1"
     with pytest.raises(ConfigError, match="a corridor names its zones in"):
-        parse(data, "corridor", "km1")
+        parse(data, "corridor", "rsu1")
     dup = corridor_data()
-    dup["zones"][2]["id"] = "km1"
+    dup["zones"][2]["id"] = "rsu1"
     with pytest.raises(ConfigError, match="ids must be unique"):
-        parse(dup, "corridor", "km1")
+        parse(dup, "corridor", "rsu1")
 
 
 def test_zone_count_must_match_the_file() -> None:
