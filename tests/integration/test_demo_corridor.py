@@ -93,8 +93,8 @@ out_degree = 3
 class CorridorRun:
     out: Path
     exit_code: int
-    stdout: str
     stderr_tail: str
+    """The end of what it printed (the console writes to stderr): the summary and then some."""
     leftovers: list[str]
 
     def json(self, name: str) -> dict[str, Any]:
@@ -115,7 +115,7 @@ def corridor_demo(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Corridor
     try:
         code = proc.wait(DEMO_TIMEOUT_S)
         leftovers = [f"{pid}: {cmd}" for pid, cmd in sorted(run_processes(token, out).items())]
-        yield CorridorRun(out, code, "\n".join(proc.stdout_lines()), proc.stderr_tail(30), leftovers)
+        yield CorridorRun(out, code, proc.stderr_tail(40), leftovers)
     finally:
         kill_run(proc, token, out)
         assert not run_processes(token, out), "processes of the demo survived the teardown"
@@ -130,7 +130,8 @@ def test_corridor_demo_exits_and_leaves_nothing_running(corridor_demo: CorridorR
         assert data[:8] == PNG_MAGIC and len(data) > 5000, png
     # one summary line per zone
     for zone in ZONES:
-        assert re.search(rf"zone {zone}\s+\d+-\d+\s+m: rounds \d+ ok", corridor_demo.stdout), corridor_demo.stdout
+        line = rf"zone {zone}\s+\d+-\d+\s+m: rounds \d+ ok"
+        assert re.search(line, corridor_demo.stderr_tail), corridor_demo.stderr_tail
 
 
 @pytest.mark.timeout(TEST_TIMEOUT_S)
