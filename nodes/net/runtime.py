@@ -156,14 +156,17 @@ class NodeRuntime:
             self.session.liveliness().declare_subscriber(topics.member(self.zone), on_token, history=True)
         )
 
-    def serve_certificate(self) -> None:
+    def serve_certificate(self, zone: str | None = None) -> None:
+        """Answer ``cert/<id>`` queries in our zone (or ``zone``: a certificate names no zone,
+        and a corridor vehicle serves its own in every zone it may be in or has left)."""
         cert = self.keys.cert
 
         def on_query(query: zenoh.Query) -> None:
             # Replying inside a queryable callback is the documented pattern (not a put/get).
             query.reply(query.key_expr, cert)
 
-        self._held.append(self.session.declare_queryable(topics.cert(self.zone, self.keys.identity.node_id), on_query))
+        key = topics.cert(self.zone if zone is None else zone, self.keys.identity.node_id)
+        self._held.append(self.session.declare_queryable(key, on_query))
 
     def declare_member_token(self) -> None:
         token = self.session.liveliness().declare_token(topics.member(self.zone, self.keys.identity.node_id))
@@ -288,6 +291,19 @@ class NodeRuntime:
             self.inbox.release(parked)
         if self.on_admitted is not None:
             self.on_admitted(node_id, cert.role)
+
+    def known_certificates(self) -> dict[str, tuple[bytes, str]]:
+        """Every key admitted so far (CA-verified certificates, and our own): id -> (key, role)."""
+        return {i: (key, self.roles[i]) for i, key in self.directory.snapshot().items() if i in self.roles}
+
+    def admit_known(self, known: Mapping[str, tuple[bytes, str]]) -> None:
+        """Take keys another runtime of this node already verified (``known_certificates``):
+        a certificate binds id, role and key, not a zone, so a vehicle handed over to the next
+        zone need not fetch again the certificates of its drivers and of the peers it meets."""
+        for node_id, (key, role) in known.items():
+            if node_id not in self.directory:
+                self.directory.add(node_id, key)
+                self.roles[node_id] = role
 
     def forget(self, node_id: str) -> None:
         self.directory.remove(node_id)

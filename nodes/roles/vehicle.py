@@ -353,6 +353,7 @@ def _corridor(
     zones and are printed once, at the end."""
     placement = Placement(keys.identity.node_id, routes, args.zone)
     totals: dict[str, Counter[str]] = {"rejected": Counter(), "traffic": Counter()}
+    known: dict[str, tuple[bytes, str]] = {}
     zone, first, handovers = args.zone, True, 0
     try:
         while True:
@@ -360,7 +361,7 @@ def _corridor(
             zargs = argparse.Namespace(**{**vars(args), "zone": zone, "base_id": route.base_id,
                                           "connect": [route.endpoint]})  # fmt: skip
             node = _zone_session(zargs, "vehicle", keys, make_machine, radio, log, placement=placement,
-                                 first=first, totals=totals)  # fmt: skip
+                                 first=first, totals=totals, known=known)  # fmt: skip
             if node is None or node.move_to is None:
                 return
             closed_at = time.time()
@@ -386,13 +387,18 @@ def _zone_session(
     placement: Placement | None = None,
     first: bool = True,
     totals: dict[str, Counter[str]] | None = None,
+    known: dict[str, tuple[bytes, str]] | None = None,
 ) -> ParticipantNode | None:
     """A session on ``args.connect`` in ``args.zone`` until a stop signal or, with a
-    ``placement``, until the bridge's positions place us in another zone (returns the node)."""
+    ``placement``, until the bridge's positions place us in another zone (returns the node).
+    ``known``: certificates verified in earlier zones, taken in and then updated (only keys
+    travel from zone to zone; rounds, masks and group keys stay with their zone's machine)."""
     config = zconfig.build_config(zconfig.options_from_args(args, mode="client"))
     node: ParticipantNode | None = None
     with lifecycle.open_session(config) as session:
         rt = NodeRuntime(session, args.zone, keys, log)
+        if known is not None:
+            rt.admit_known(known)
         advice_to = tuple(getattr(args, "advice_to", None) or ())
         truth = radio() if radio is not None else None
         node = ParticipantNode(rt, make_machine(rt, args, truth), args.base_id, advice_to)
@@ -413,6 +419,10 @@ def _zone_session(
             node.placement = placement
             for zone in sorted(placement.zones):
                 rt.subscribe(topics.positions(zone), "positions")
+                if zone != args.zone:
+                    # Our advice of a round in the zone we just left may reach its observers
+                    # after we did: they can still fetch our certificate there.
+                    rt.serve_certificate(zone)
             rt.request_keys(["bridge"])  # whose positions move us; any certified bridge's count
         rt.serve_certificate()
         rt.request_keys([args.base_id])
@@ -437,6 +447,8 @@ def _zone_session(
             if totals is not None:
                 totals["rejected"].update(rt.rejected)
                 totals["traffic"].update(rt.traffic.snapshot())
+            if known is not None:
+                known.update(rt.known_certificates())
     return node
 
 
