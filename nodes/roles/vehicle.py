@@ -455,11 +455,14 @@ def _zone_session(
 def run(args: argparse.Namespace) -> int:
     model = resolve_model(args.model)
     zone = load_zone(args.config, args.zone) if args.config is not None else None
-    for route in args.route:  # every zone a corridor vehicle may reach: checked before it starts
-        target = parse_route(route).zone
+    if args.route:  # every zone a corridor vehicle may reach: checked before it starts
         if args.config is None:
             raise ConfigError("--route: a corridor vehicle needs --config (each zone's [round] and [policy])")
-        load_zone(args.config, target)
+        for route in routes_by_zone([parse_route(r) for r in args.route], args.zone).values():
+            try:
+                load_zone(args.config, route.zone)
+            except ConfigError as exc:
+                raise ConfigError(f"--route {route.zone}: {exc}") from None
     me = load(args.key).identity.node_id
 
     def make(rt: NodeRuntime, a: argparse.Namespace, truth: RadioTruth | None) -> ParticipantMachine:

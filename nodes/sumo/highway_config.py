@@ -412,5 +412,6 @@ def require_zone_count(cfg: HighwayConfig, zones: int, path: Path) -> None:
     if zones < 1:
         raise ConfigError(f"--zones: must be >= 1, got {zones}")
     if zones != have:
-        hint = "configs/highway.toml" if zones == 1 else "a corridor file with as many [[zones]] (corridor.toml)"
-        raise ConfigError(f"--zones {zones}: {path} has {have} zone{'s' if have > 1 else ''}; use {hint}")
+        other = "configs/highway.toml" if zones == 1 else f"a corridor file with {zones} [[zones]]"
+        raise ConfigError(f"--zones {zones}: {path} has {have} zone{'s' if have > 1 else ''}; "
+                          f"run it with --zones {have}, or take {other}")  # fmt: skip

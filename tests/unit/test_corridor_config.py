@@ -110,9 +110,9 @@ def test_zone_count_must_match_the_file() -> None:
     corridor, highway = load_highway_config(CORRIDOR), load_highway_config(HIGHWAY)
     with pytest.raises(ConfigError, match=r"--zones 2: .* has 3 zones"):
         require_zone_count(corridor, 2, CORRIDOR)
-    with pytest.raises(ConfigError, match=r"--zones 1: .* has 3 zones; use configs/highway.toml"):
+    with pytest.raises(ConfigError, match=r"has 3 zones; run it with --zones 3, or take configs/highway.toml"):
         require_zone_count(corridor, 1, CORRIDOR)
-    with pytest.raises(ConfigError, match=r"--zones 3: .* has 1 zone; use a corridor file"):
+    with pytest.raises(ConfigError, match=r"has 1 zone; run it with --zones 1, or take a corridor file with 3"):
         require_zone_count(highway, 3, HIGHWAY)
     with pytest.raises(ConfigError, match="--zones: must be >= 1"):
         require_zone_count(highway, 0, HIGHWAY)
