@@ -237,30 +237,32 @@ def _drive(launcher: CorridorLauncher, bridge: Proc, steps: int) -> None:
         task = progress.add_task("corridor", total=steps, info="")
         while bridge.returncode is None:
             launcher.fleet.watch()  # a vehicle process that dies is an event, not the demo's end
-            got = False
+            got, epoch = False, launcher.epoch
             for link in links:
-                assert link.rt is not None and link.observer is not None
-                while (item := link.rt.next_item(0.0)) is not None:
+                while (item := _next(link, 0.0)) is not None:
                     got = True
-                    if item.tag == "positions":
-                        launcher.on_positions(link, item)
-                    else:
-                        link.observer.handle(item)
-            if not got:
-                first = links[0]
-                assert first.rt is not None and first.observer is not None
-                item = first.rt.next_item(IDLE_WAIT_S)
-                if item is not None:
-                    if item.tag == "positions":
-                        launcher.on_positions(first, item)
-                    else:
-                        first.observer.handle(item)
-                continue
+                    _handle(launcher, link, item)
+            if not got and (item := _next(links[0], IDLE_WAIT_S)) is not None:
+                _handle(launcher, links[0], item)
+            if launcher.epoch == epoch:
+                continue  # the progress line moves with the bridge's steps
             ok = [sum(1 for v in link.observer.rounds.values() if v.report and v.report["status"] == "ok")
                   for link in links if link.observer is not None]  # fmt: skip
             info = (f"t={launcher.sim_t:.0f}s vehicles={len(launcher.running)} rounds ok "
                     f"{'/'.join(map(str, ok))} handovers={launcher.handovers_seen}")  # fmt: skip
             progress.update(task, completed=launcher.epoch, info=info)
+
+
+def _next(link: ZoneLink, timeout: float) -> Item | None:
+    assert link.rt is not None
+    return link.rt.next_item(timeout)
+
+
+def _handle(launcher: CorridorLauncher, link: ZoneLink, item: Item) -> None:
+    if item.tag == "positions":
+        launcher.on_positions(link, item)
+    elif link.observer is not None:
+        link.observer.handle(item)
 
 
 def _fmt(value: float | None, spec: str) -> str:

@@ -428,9 +428,12 @@ def _advised(
             w0 = time.monotonic()
             if args.realtime:
                 next_wall += dt
-                while (left := next_wall - time.monotonic()) > 0:
+                while True:  # at least once, also when the step is late: what came is applied
+                    left = max(next_wall - time.monotonic(), 0.0)
                     for _, bridge in zones:
                         bridge.pump(min(left / len(zones), 0.02))
+                    if time.monotonic() >= next_wall:
+                        break
             else:
                 # Every zone's round of this step runs at once; wait for each in turn.
                 for (_, bridge), rec, (_, members, _) in zip(zones, recs, views, strict=True):
