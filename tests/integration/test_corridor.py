@@ -204,9 +204,11 @@ def test_a_platoon_is_handed_over_along_three_zones_across_the_router_mesh(corri
         assert [e["zone"] for e in events(proc, "zone")] == ["z2", "z3"]
         stats = events(proc, "stats")[-1]
         assert stats["handovers"] == 2 and stats["zone"] == "z3"
-        # the forged frames were seen and refused: the intruder's (role), the replay (auth)
-        assert stats["rejected"].get("role", 0) >= 1, stats
-        assert stats["rejected"].get("auth", 0) >= 1, stats
+        # the forged frames were seen and refused: the replay (auth) and the intruder's (role;
+        # unknown_sender if its certificate fetch missed on a loaded machine: refused all the same)
+        rejected = stats["rejected"]
+        assert rejected.get("auth", 0) >= 1, stats
+        assert rejected.get("role", 0) + rejected.get("unknown_sender", 0) >= 1, stats
 
     # Rounds in every zone, every advice the grid oracle's, no car in two zones' rounds at once.
     for zone in ZONES:
