@@ -156,14 +156,17 @@ class NodeRuntime:
             self.session.liveliness().declare_subscriber(topics.member(self.zone), on_token, history=True)
         )
 
-    def serve_certificate(self) -> None:
+    def serve_certificate(self, zone: str | None = None) -> None:
+        """Answer ``cert/<id>`` queries in our zone (or ``zone``: a certificate names no zone,
+        and a corridor vehicle serves its own in every zone it may be in or has left)."""
         cert = self.keys.cert
 
         def on_query(query: zenoh.Query) -> None:
             # Replying inside a queryable callback is the documented pattern (not a put/get).
             query.reply(query.key_expr, cert)
 
-        self._held.append(self.session.declare_queryable(topics.cert(self.zone, self.keys.identity.node_id), on_query))
+        key = topics.cert(self.zone if zone is None else zone, self.keys.identity.node_id)
+        self._held.append(self.session.declare_queryable(key, on_query))
 
     def declare_member_token(self) -> None:
         token = self.session.liveliness().declare_token(topics.member(self.zone, self.keys.identity.node_id))
@@ -289,6 +292,19 @@ class NodeRuntime:
         if self.on_admitted is not None:
             self.on_admitted(node_id, cert.role)
 
+    def known_certificates(self) -> dict[str, tuple[bytes, str]]:
+        """Every key admitted so far (CA-verified certificates, and our own): id -> (key, role)."""
+        return {i: (key, self.roles[i]) for i, key in self.directory.snapshot().items() if i in self.roles}
+
+    def admit_known(self, known: Mapping[str, tuple[bytes, str]]) -> None:
+        """Take keys another runtime of this node already verified (``known_certificates``):
+        a certificate binds id, role and key, not a zone, so a vehicle handed over to the next
+        zone need not fetch again the certificates of its drivers and of the peers it meets."""
+        for node_id, (key, role) in known.items():
+            if node_id not in self.directory:
+                self.directory.add(node_id, key)
+                self.roles[node_id] = role
+
     def forget(self, node_id: str) -> None:
         self.directory.remove(node_id)
         self.keyring.forget(node_id)
@@ -329,10 +345,12 @@ class NodeRuntime:
             self.count("auth", f"{item.tag} from {env.sender}: {exc}", item.payload)
         return None
 
-    def decode_report(self, item: Item, kind: str) -> tuple[str, dict[str, Any]] | None:
-        """Verify a signed report of ``kind`` (nodes/net/reports.py) like :meth:`decode`."""
+    def decode_report(self, item: Item, kind: str, zone: str | None = None) -> tuple[str, dict[str, Any]] | None:
+        """Verify a signed report of ``kind`` (nodes/net/reports.py) like :meth:`decode`; one
+        of another ``zone`` than ours (a corridor's next zone) verifies only as that zone's."""
+        bound = self.zone if zone is None else zone
         return self._decode_body(
-            item, kind, reports.claimed_sender, lambda data: reports.unpack(data, kind, self.zone, self.directory)
+            item, kind, reports.claimed_sender, lambda data: reports.unpack(data, kind, bound, self.directory)
         )
 
     def decode_advice(self, item: Item) -> tuple[str, dict[str, Any]] | None:
@@ -477,15 +495,24 @@ def frame_digest(payload: bytes) -> str:
     return hashlib.blake2b(payload, digest_size=6).hexdigest()
 
 
-def run_loop(rt: NodeRuntime, on_item: Callable[[Item], None], on_tick: Callable[[], float | None]) -> None:
+def run_loop(
+    rt: NodeRuntime,
+    on_item: Callable[[Item], None],
+    on_tick: Callable[[], float | None],
+    *,
+    until: Callable[[], bool] | None = None,
+    stats: bool = True,
+) -> None:
     """The main loop: ``on_tick`` returns how long we may wait for the next item (None: forever).
 
     A handler that raises anything but a stop (SystemExit, KeyboardInterrupt) is a bug: it is
-    logged with the frame's digest, counted as ``internal``, and the loop goes on. When the loop
-    ends (a stop signal) the node prints its counters as an ``EVENT {"event": "stats", ...}`` line.
+    logged with the frame's digest, counted as ``internal``, and the loop goes on. The loop ends
+    on a stop signal, or when ``until()`` turns true (checked after every item and tick: a
+    vehicle's handover). Then, with ``stats``, the node prints its counters as an
+    ``EVENT {"event": "stats", ...}`` line (a node that outlives its runtime prints its own).
     """
     try:
-        while True:
+        while until is None or not until():
             item: Item | None = None
             try:
                 wait = on_tick()
@@ -498,4 +525,5 @@ def run_loop(rt: NodeRuntime, on_item: Callable[[Item], None], on_tick: Callable
                 if n <= LOG_FIRST or n % LOG_EVERY == 0:
                     rt.log.exception("internal error #%d handling %s; going on", n, where)
     finally:
-        lifecycle.event("stats", **rt.stats())
+        if stats:
+            lifecycle.event("stats", **rt.stats())
