@@ -438,3 +438,37 @@ def test_a_vehicle_killed_while_the_fleet_starts_is_an_event_and_restarted(
     ok = [r for r in report["rounds"] if r["status"] == "ok"]
     assert len(ok) >= 5 and all(r["members"] == CASE1_IDS for r in ok)
     assert all(close(r["advised_speed_kmh"], r["oracle_speed_kmh"]) for r in ok)
+
+
+@pytest.mark.timeout(150)
+def test_a_second_fleet_with_the_same_ids_in_the_same_zone_ends_with_an_exit_code_not_a_traceback(
+    procs: ProcSet, tmp_path: Path, router: Router
+) -> None:
+    """Issue 12's host-side fleet beside a running one: the same zone, the same node ids, another
+    CA. Neither fleet admits the other's nodes, no ok round of the newcomer is wrong, and when it
+    cannot get its rounds in time it says so, writes fleet.json and exits 1."""
+    first_out, second_out = tmp_path / "first", tmp_path / "second"
+    first = procs.spawn(cli_argv("fleet", "--config", str(CASE1), "--connect", router.endpoint, "--rounds", "100000",
+                                 "--period", "0.1", "--out", str(first_out)), "fleet-first")  # fmt: skip
+    deadline = time.monotonic() + 60.0
+    while "processes READY" not in first.stderr_tail():  # the launcher's console is its stderr
+        assert time.monotonic() < deadline and first.returncode is None, first.stderr_tail()
+        time.sleep(0.05)  # poll
+    second_argv = cli_argv("fleet", "--config", str(CASE1), "--connect", router.endpoint, "--rounds", "100000",
+                           "--period", "0.1", "--timeout", "8", "--out", str(second_out))  # fmt: skip
+    second = procs.spawn(second_argv, "fleet-second")
+    assert second.wait(90.0) == 1, second.stderr_tail()
+    printed = "\n".join(second.stdout_lines()) + second.stderr_tail(200)
+    assert "Traceback" not in printed, printed
+    assert "of 100000 ok rounds within 8 s" in printed, printed
+    report = json.loads((second_out / "fleet.json").read_text())
+    assert report["error"] and "ok rounds within" in report["error"]
+    ok = [r for r in report["rounds"] if r["status"] == "ok"]
+    assert ok, report["rounds"][-3:]  # two fleets share the zone: the newcomer still completes rounds
+    assert all(r["members"] == CASE1_IDS and close(r["advised_speed_kmh"], r["oracle_speed_kmh"]) for r in ok), ok
+    # The newcomer's nodes saw the first fleet's certificates and refused them (another CA).
+    refused = sum(n.get("unknown_sender", 0) + n.get("auth", 0) + n.get("cert", 0)
+                  for n in report["rejected_by_node"].values())  # fmt: skip
+    assert refused > 0, report["rejected_by_node"]
+    assert first.returncode is None, first.stderr_tail()  # the first fleet is untouched
+    assert harness.live_pids_mentioning(str(second_out)) == []
