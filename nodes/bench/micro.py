@@ -277,6 +277,16 @@ def time_op(fn: Callable[[], object], *, batch_s: float = 0.02, repeats: int = 5
     return {"us": statistics.median(per_call), "us_min": min(per_call), "calls": number * repeats}
 
 
+COLD_CALLS = 30
+COLD_PAUSE_S = 0.02
+"""A node handles a frame after tens of milliseconds of other work or sleep, never in a tight
+loop: ``us_cold`` is the CPU time (``time.thread_time``) of one call after such a pause. Measured
+here it is 5-10x ``us`` (106 -> 1,155 us for the seat at N=6): the interpreter's caches and
+branch history are someone else's by then. Per-frame costs in a real node are of that order,
+which is why a member's CPU per round in the fleet is milliseconds, not the sum of the hot
+figures (``vehicle_round_cpu_us``)."""
+
+
 def _handle_announce_us(n: int, repeats: int) -> dict[str, float]:
     """VehicleMachine.handle(its seat, which carries the announce) for the first vehicle: take
     the announce, check the seat, evaluate, mask, encode, split and seal its share. Each call
@@ -292,7 +302,7 @@ def _handle_announce_us(n: int, repeats: int) -> dict[str, float]:
     machine = VehicleMachine(me, BASE_ID, model, keyrings[me], numpy_source(np.random.default_rng(SEED)))
     per_batch = 200
     pending = iter([dataclasses.replace(seat, round_id=r, announce=dataclasses.replace(announce, round_id=r))
-                    for r in range(1, per_batch * repeats + 2)])  # fmt: skip
+                    for r in range(1, per_batch * repeats + COLD_CALLS + 2)])  # fmt: skip
 
     def call() -> None:
         machine.handle(next(pending), 0.0, BASE_ID)
@@ -304,7 +314,14 @@ def _handle_announce_us(n: int, repeats: int) -> dict[str, float]:
         for _ in range(per_batch):
             call()
         per_call.append((time.perf_counter() - t0) / per_batch * 1e6)
-    return {"us": statistics.median(per_call), "us_min": min(per_call), "calls": per_batch * repeats}
+    cold = []
+    for _ in range(COLD_CALLS):
+        time.sleep(COLD_PAUSE_S)  # the pause between a node's frames, not a synchronisation
+        t0 = time.thread_time()
+        call()
+        cold.append((time.thread_time() - t0) * 1e6)
+    return {"us": statistics.median(per_call), "us_min": min(per_call), "calls": per_batch * repeats,
+            "us_cold": statistics.median(cold), "cold_calls": COLD_CALLS, "cold_pause_s": COLD_PAUSE_S}  # fmt: skip
 
 
 def _codec_ops(

@@ -185,7 +185,11 @@ def _bytes_and_ops(doc: dict[str, Any]) -> Table:
     for name in KEY_OPS:
         t.add_row(name, f"{ops[name]['us']:.1f} us")
     for n, path in doc["crypto_codec"]["vehicle_round_cpu_us"].items():
-        t.add_row(f"one vehicle's CPU per round, N={n}", f"{path['us']:.0f} us")
+        t.add_row(f"one vehicle's CPU per round, N={n} (hot loop)", f"{path['us']:.0f} us")
+        handle = ops.get(f"vehicle_handle_announce_n{n}", {})
+        if "us_cold" in handle:
+            t.add_row(f"  its seat handled after a {1000 * handle['cold_pause_s']:.0f} ms pause, N={n}",
+                      f"{handle['us_cold']:.0f} us (hot {handle['us']:.0f})")  # fmt: skip
     return t
 
 

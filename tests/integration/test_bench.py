@@ -109,6 +109,8 @@ def test_quick_bench_writes_every_section_and_leaves_no_process(procs: ProcSet, 
     assert shares[19]["payload_bytes"] == 152  # the paper's figure: 19 uint64 values
     assert all(positive(s["overhead_bytes"]) and s["frame_bytes"] > s["payload_bytes"] for s in shares.values())
     assert all(positive(op["us"]) for op in doc["crypto_codec"]["ops"].values())
+    handles = [op for name, op in doc["crypto_codec"]["ops"].items() if name.startswith("vehicle_handle_announce_n")]
+    assert handles and all(positive(op["us_cold"]) and op["cold_calls"] > 0 for op in handles), handles
     assert positive(doc["host"]["cpus"])
 
     scale = {e["n"]: e for e in doc["scale"]}
