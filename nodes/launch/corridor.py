@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import logging
 import sys
 import time
@@ -32,13 +31,12 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from mpccsas.emissions import CostModel
 from mpccsas.errors import ConfigError, MpccsasError
-from nodes.launch import demo_compare
 from nodes.launch.corridor_report import build_corridor_report, draw_corridor_plots, handover_events
-from nodes.launch.demo import BRIDGE_ID, _compare, _run_child, type_models
+from nodes.launch.demo import BRIDGE_ID, _run_child, finish, type_models
 from nodes.launch.fleet import OBSERVER_ID, Fleet
 from nodes.launch.procs import Proc, embedded_router, spawn
 from nodes.net import lifecycle, topics, zconfig
-from nodes.net.output import console, write_json
+from nodes.net.output import console
 from nodes.net.runtime import Item, NodeRuntime
 from nodes.net.zone_config import ZoneConfig, station_ids
 from nodes.net.zone_config import load as load_zone
@@ -203,30 +201,15 @@ def run(args: argparse.Namespace, cfg: HighwayConfig, log: logging.Logger) -> in
     except lifecycle.Terminated:
         console.print("interrupted: stopping every process")
         return 130
-    baseline = json.loads((out / "baseline.json").read_text())
-    advised = json.loads((out / "advised.json").read_text())
-    compare: list[dict[str, Any]] = []
-    if args.compare:
-        try:
-            compare = _compare(common, baseline, advised, args.static_limit, out, logs)
-        except lifecycle.Terminated:
-            console.print("interrupted: stopping every process")
-            return 130
-    report = build_corridor_report(
-        scenario=str(args.config), cfg=cfg, zones=zones, seed=seed, duration=args.duration, baseline=baseline,
-        advised=advised, views=views, car_type=car_type, cost_models=cost_models, fleet=fleet,
-        wall_s=time.monotonic() - t0, handovers=handover_events(fleet), handovers_seen=launcher.handovers_seen,
-    )  # fmt: skip
-    report["events"] = fleet.events
-    report["v2v"] = fleet.traffic()
-    report["compare"] = compare
-    report["start"] = {"method": fleet.start_method, "forked": fleet.starter.forked, "spawned": fleet.starter.spawned}
-    write_json(out / "report.json", report)
-    plots = draw_corridor_plots(report, baseline, advised, out)
-    if compare:
-        plots.append(demo_compare.plot(compare, out / "compare.png"))
-    _print_summary(report, out, plots)
-    return 0
+
+    def build(baseline: dict[str, Any], advised: dict[str, Any]) -> dict[str, Any]:
+        return build_corridor_report(
+            scenario=str(args.config), cfg=cfg, zones=zones, seed=seed, duration=args.duration, baseline=baseline,
+            advised=advised, views=views, car_type=car_type, cost_models=cost_models, fleet=fleet,
+            wall_s=time.monotonic() - t0, handovers=handover_events(fleet), handovers_seen=launcher.handovers_seen,
+        )  # fmt: skip
+
+    return finish(args, common, fleet, build, draw_corridor_plots, _print_summary)
 
 
 def _drive(launcher: CorridorLauncher, bridge: Proc, steps: int) -> None:

@@ -14,6 +14,7 @@ import contextlib
 import json
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -191,29 +192,46 @@ def run(args: argparse.Namespace) -> int:
     except lifecycle.Terminated:
         console.print("interrupted: stopping every process")
         return 130
+
+    def build(baseline: dict[str, Any], advised: dict[str, Any]) -> dict[str, Any]:
+        return build_report(
+            scenario=str(args.config), cfg=cfg, zone=zone, seed=seed, duration=args.duration, baseline=baseline,
+            advised=advised, views=views, car_type=car_type, cost_models=cost_models, fleet=fleet,
+            wall_s=time.monotonic() - t0,
+        )  # fmt: skip
+
+    return finish(args, common, fleet, build, draw_plots, _print_summary)
+
+
+Build = Callable[[dict[str, Any], dict[str, Any]], dict[str, Any]]
+Draw = Callable[[dict[str, Any], dict[str, Any], dict[str, Any], Path], list[Path]]
+Summary = Callable[[dict[str, Any], Path, list[Path]], None]
+
+
+def finish(args: argparse.Namespace, common: list[str], fleet: Fleet, build: Build, draw: Draw,
+           summary: Summary) -> int:  # fmt: skip
+    """After the closed loop (one zone or a corridor): the comparison runs, report.json with the
+    fleet's events, radio counters and start path, the plots and the summary; the exit code."""
+    out: Path = args.out
     baseline = json.loads((out / "baseline.json").read_text())
     advised = json.loads((out / "advised.json").read_text())
     compare: list[dict[str, Any]] = []
     if args.compare:
         try:
-            compare = _compare(common, baseline, advised, args.static_limit, out, logs)
+            compare = _compare(common, baseline, advised, args.static_limit, out, out / "logs")
         except lifecycle.Terminated:
             console.print("interrupted: stopping every process")
             return 130
-    report = build_report(
-        scenario=str(args.config), cfg=cfg, zone=zone, seed=seed, duration=args.duration, baseline=baseline,
-        advised=advised, views=views, car_type=car_type, cost_models=cost_models, fleet=fleet,
-        wall_s=time.monotonic() - t0,
-    )  # fmt: skip
+    report = build(baseline, advised)
     report["events"] = fleet.events
     report["v2v"] = fleet.traffic()
     report["compare"] = compare
     report["start"] = {"method": fleet.start_method, "forked": fleet.starter.forked, "spawned": fleet.starter.spawned}
     write_json(out / "report.json", report)
-    plots = draw_plots(report, baseline, advised, out)
+    plots = draw(report, baseline, advised, out)
     if compare:
         plots.append(demo_compare.plot(compare, out / "compare.png"))
-    _print_summary(report, out, plots)
+    summary(report, out, plots)
     return 0
 
 
