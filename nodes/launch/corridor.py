@@ -29,10 +29,9 @@ from typing import Any
 
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-from mpccsas.emissions import CostModel
 from mpccsas.errors import ConfigError, MpccsasError
 from nodes.launch.corridor_report import build_corridor_report, draw_corridor_plots, handover_events
-from nodes.launch.demo import BRIDGE_ID, _run_child, finish, type_models
+from nodes.launch.demo import BRIDGE_ID, _run_child, finish, prepare
 from nodes.launch.fleet import OBSERVER_ID, Fleet
 from nodes.launch.procs import Proc, embedded_router, spawn
 from nodes.net import lifecycle, topics, zconfig
@@ -40,7 +39,6 @@ from nodes.net.output import console
 from nodes.net.runtime import Item, NodeRuntime
 from nodes.net.zone_config import ZoneConfig, station_ids
 from nodes.net.zone_config import load as load_zone
-from nodes.roles.models import resolve_model
 from nodes.roles.observer import Observer, RoundView
 from nodes.sumo.highway_config import HighwayConfig
 
@@ -134,20 +132,7 @@ def run(args: argparse.Namespace, cfg: HighwayConfig, log: logging.Logger) -> in
     zones = [load_zone(args.config, span.id) for span in cfg.zones]
     if zones[0].graph.topology != "bridge":
         raise ConfigError(f"{args.config}: graph.topology must be 'bridge' for the demo")
-    seed = cfg.scenario.seed if args.seed is None else args.seed
-    out: Path = args.out
-    logs = out / "logs"
-    try:
-        logs.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"--out: cannot write to {out}: {exc.strerror}") from exc
-    t0 = time.monotonic()
-    models = type_models(cfg)
-    with console.status("computing the emission curves of the vehicle classes (SUMO emissionsMap)"):
-        cost_models: dict[str, CostModel] = {t: resolve_model(m) for t, m in models.items()}
-    steps = round(args.duration / cfg.scenario.step_length_s)
-    common = ["--config", str(args.config), "--duration", str(args.duration), "--seed", str(seed),
-              "--cache", str(out / "scenario-cache")]  # fmt: skip
+    seed, out, logs, t0, models, cost_models, steps, common = prepare(args, cfg)
     lifecycle.install_signal_handlers()
     try:
         with contextlib.ExitStack() as stack:  # unwinds last-started first: bridge, fleet, routers

@@ -16,7 +16,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -72,6 +72,40 @@ def type_models(cfg: HighwayConfig) -> dict[str, str]:
         cap = f"@{t.max_speed_kmh:g}" if t.max_speed_kmh is not None else ""
         out[t.id] = f"sumo:{t.emission_class}{cap}"
     return out
+
+
+class Prepared(NamedTuple):
+    """What a demo run (one zone or a corridor) starts from."""
+
+    seed: int
+    out: Path
+    logs: Path
+    t0: float
+    models: dict[str, str]
+    cost_models: dict[str, CostModel]
+    steps: int
+    common: list[str]
+    """The arguments every bridge run of the demo shares (config, duration, seed, cache)."""
+
+
+def prepare(args: argparse.Namespace, cfg: HighwayConfig) -> Prepared:
+    """The output folder (ConfigError if it cannot be written), the vehicle classes' cost models
+    and the bridge's common arguments."""
+    seed = cfg.scenario.seed if args.seed is None else args.seed
+    out: Path = args.out
+    logs = out / "logs"
+    try:
+        logs.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:  # e.g. a bind-mounted folder the container's user may not write
+        raise ConfigError(f"--out: cannot write to {out}: {exc.strerror}") from exc
+    t0 = time.monotonic()
+    models = type_models(cfg)
+    with console.status("computing the emission curves of the vehicle classes (SUMO emissionsMap)"):
+        cost_models: dict[str, CostModel] = {t: resolve_model(m) for t, m in models.items()}
+    steps = round(args.duration / cfg.scenario.step_length_s)
+    common = ["--config", str(args.config), "--duration", str(args.duration), "--seed", str(seed),
+              "--cache", str(out / "scenario-cache")]  # fmt: skip
+    return Prepared(seed, out, logs, t0, models, cost_models, steps, common)
 
 
 def _run_child(argv: list[str], name: str, logs: Path, timeout: float) -> None:
@@ -138,20 +172,7 @@ def run(args: argparse.Namespace) -> int:
     zone = load_zone(args.config)
     if zone.graph.topology != "bridge":
         raise ConfigError(f"{args.config}: graph.topology must be 'bridge' for the demo")
-    seed = cfg.scenario.seed if args.seed is None else args.seed
-    out: Path = args.out
-    logs = out / "logs"
-    try:
-        logs.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:  # e.g. a bind-mounted folder the container's user may not write
-        raise ConfigError(f"--out: cannot write to {out}: {exc.strerror}") from exc
-    t0 = time.monotonic()
-    models = type_models(cfg)
-    with console.status("computing the emission curves of the vehicle classes (SUMO emissionsMap)"):
-        cost_models: dict[str, CostModel] = {t: resolve_model(m) for t, m in models.items()}
-    steps = round(args.duration / cfg.scenario.step_length_s)
-    common = ["--config", str(args.config), "--duration", str(args.duration), "--seed", str(seed),
-              "--cache", str(out / "scenario-cache")]  # fmt: skip
+    seed, out, logs, t0, models, cost_models, steps, common = prepare(args, cfg)
     # Before the first child: children run in their own process groups, so a stop signal that
     # killed this process outright would leave them running (the baseline bridge included).
     lifecycle.install_signal_handlers()
