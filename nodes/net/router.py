@@ -11,8 +11,8 @@ keep the process alive at exit.
 Before zenoh starts its threads it tunes glibc's allocator (:func:`tune_allocator`; off with
 ``--no-allocator-tuning``): a router whose clients crash and come back held on to about 45 KiB
 per killed client session with glibc's defaults (one malloc arena per thread, freed memory kept
-in each), about 13 KiB with one arena and memory returned as soon as it is freed (the soak,
-README). What is left is zenoh's own (eclipse-zenoh/zenoh#2248).
+in each), 6-13 KiB with one arena and memory returned as soon as it is freed (the soak, README:
++6 % from round 100 to 1,000 of case 3, was +29 %). What is left is zenoh's own.
 
 Used as ``mpccsas router --listen EP`` (the CLI calls :func:`add_arguments` and :func:`run`) or
 ``python -m nodes.net.router``. Exit codes: see :mod:`nodes.net.lifecycle`.
