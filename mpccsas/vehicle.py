@@ -622,7 +622,7 @@ class VehicleMachine(ParticipantMachine):
     def _carry(self, prev: _Round | None, fresh: _Round, now: float) -> list[Output]:
         """A refinement round: work out its zoomed grid from the refined round's answer and
         keep that round's group key. A member whose copy of the refined round's result got
-        lost takes it from the announce (signed by the base like the result), adopting that
+        lost takes it from the announce (which came in its seat, MAC'd by the base like the result), adopting that
         round's advice first. Anything that does not add up (we did not share in that round,
         another member set, mask or grid, a result that differs from the one we got) makes
         us sit the refinement out, like a policy refusal."""
@@ -645,7 +645,7 @@ class VehicleMachine(ParticipantMachine):
 
     def _start(self, r: _Round) -> list[Output]:
         a = r.announce
-        speeds = r.speeds if r.speeds is not None else grid_speeds(a.grid_lo_kmh, a.grid_hi_kmh, a.grid_m)
+        speeds = _speeds(r)
         values = np.asarray(self._cost(speeds), dtype=np.float64)
         if values.shape != speeds.shape or not np.all(np.isfinite(values)):
             raise LocalProtocolError("cost model returned a malformed vector", round_id=a.round_id,
@@ -717,11 +717,18 @@ class VehicleMachine(ParticipantMachine):
         a = r.announce
         # The highest speed among the tied minima: the oracle's rule (optimum.argmin_highest).
         index = max(r.mask.grid_index(i) for i in res.wire_indices)
-        speeds = r.speeds if r.speeds is not None else grid_speeds(a.grid_lo_kmh, a.grid_hi_kmh, a.grid_m)
-        speed = float(speeds[index])
+        speed = float(_speeds(r)[index])
         if self._policy is not None and not self._policy.advice_allowed(speed):
             return [Refused(a.round_id, "advice_band")]
         return [Advice(a.round_id, speed, index, None if a.refines is None else a.refines.round_id)]
+
+
+def _speeds(r: _Round) -> F64:
+    """The round's grid: a refinement's zoomed one, which we worked out ourselves, or the announced."""
+    if r.speeds is not None:
+        return r.speeds
+    a = r.announce
+    return grid_speeds(a.grid_lo_kmh, a.grid_hi_kmh, a.grid_m)
 
 
 def _refine_problem(prev: _Round | None, a: Announce) -> str | None:
