@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from . import codec, ring, roster
+from . import codec, ring, roster, vertex
 from .errors import ConfigError, LocalProtocolError, RemoteProtocolError
 from .events import Accepted, Decided, Output, Phase, RoundFailed
 from .graph import Digraph
@@ -57,6 +57,8 @@ class RoundParams:
     cost_bound: float = 1.0e6
     refine: Refine | None = None
     """A refinement round after every decided round (mpccsas/refine.py), or none."""
+    vertex: bool = False
+    """Results carry the vertex offset (mpccsas/vertex.py): advice between grid points."""
 
     def __post_init__(self) -> None:
         ring.FixedPoint(self.frac_bits)
@@ -70,6 +72,9 @@ class RoundParams:
             raise ConfigError(f"cost_bound must be > 0, got {self.cost_bound}")
         if self.mask is MaskMode.GROUP_PERMUTED and self.arithmetic is not Arithmetic.RING:
             raise ConfigError("mask group-permuted needs arithmetic ring (its tie-break is exact integer arithmetic)")
+        if self.vertex and self.mask is MaskMode.GROUP_PERMUTED:
+            raise ConfigError("round.vertex: needs mask affine or group, not group-permuted (a permuted "
+                              "aggregate hides which positions are neighbours)")  # fmt: skip
 
 
 @dataclass(frozen=True, slots=True)
@@ -134,6 +139,8 @@ class _Collect:
     sums: dict[str, AnyVec] = field(default_factory=dict)
     positions: tuple[int, ...] = ()
     """The result's wire positions, once decided (a refinement's announce repeats them)."""
+    offset: float | None = None
+    """The result's vertex offset, in a vertex round (a refinement's announce repeats it)."""
     member_gone: bool = False
     """A member left after the round was decided: it is not refined (the refinement would
     need every member of this round and no one else)."""
@@ -215,7 +222,7 @@ class BaseStationMachine:
         if not self.refinable() or r is None or refine is None:
             raise LocalProtocolError("nothing to refine: no round was just decided, or the zone does not refine",
                                      round_id=None, sender=None, phase=self.phase.value)  # fmt: skip
-        refines = Refinement(r.announce.round_id, r.digest, r.positions, refine.span)
+        refines = Refinement(r.announce.round_id, r.digest, r.positions, refine.span, r.offset)
         return self._open(r.plan.members, graph, now, epoch, refines)
 
     def _open(self, names: tuple[str, ...], graph: Digraph, now: float, epoch: int,
@@ -266,7 +273,7 @@ class BaseStationMachine:
             grid_lo_kmh=p.grid.lo_kmh, grid_hi_kmh=p.grid.hi_kmh, grid_m=m,
             arithmetic=p.arithmetic, frac_bits=p.frac_bits, mask=p.mask,
             affine_a=p.affine_a, affine_b=p.affine_b, timeout_s=p.timeout_s, epoch=epoch,
-            cost_bound=p.cost_bound, refines=refines,
+            cost_bound=p.cost_bound, refines=refines, vertex=p.vertex,
         )  # fmt: skip
 
     def handle(self, message: Message, now: float, sender: str | None = None) -> list[Output]:
@@ -381,7 +388,9 @@ class BaseStationMachine:
         positions = tuple(int(i) for i in np.flatnonzero(values == values.min()))
         r.phase = Phase.DONE
         r.positions = positions
-        return [Result(a.round_id, positions, r.digest), Decided(a.round_id, positions, r.plan.members)]
+        # The masks a vertex round may use keep the grid order: the offset is the members' sum's.
+        r.offset = vertex.offset(values, positions[-1]) if a.vertex else None
+        return [Result(a.round_id, positions, r.digest, r.offset), Decided(a.round_id, positions, r.plan.members)]
 
     def _abort(self, reason: str) -> list[Output]:
         r = self._round

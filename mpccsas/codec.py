@@ -15,15 +15,16 @@ Bodies (all keys required, no others allowed)::
 
     announce : r:int z:str base:str n:int lead:str md:bin(32) ro:bin(32) nc:int dummy:str|nil
                lo:float hi:float m:int ar:str fb:int mask:str a:float b:float to:float ep:int
-               cb:float [rf:REFINES, only in a refinement round]
-    REFINES  : [r:int, ad:bin(32), idx:[int], span:float]   (the round it refines: refine.py)
+               cb:float [rf:REFINES, only in a refinement round] [vx:true, only in a vertex round]
+    REFINES  : [r:int, ad:bin(32), idx:[int], span:float] (the round it refines: refine.py),
+               [..., vo:float] if that round was a vertex round
     seat     : r:int node:str i:int out:[str] in:[str] path:[bin(32)] pl:[PLACE] mem:[str]
     PLACE    : [i:int, node:str, detail:bin(32), path:[bin(32)]]
     share    : r:int from:str to:str sealed:bin
     groupkey : r:int from:str to:str sealed:bin   (the 32-byte group key, sealed to "to")
     nack     : r:int from:str to:str sealed:bin   (a binding header only: "resend to me")
     aggregate: r:int from:str to:str vec:VEC ad:bin(32)
-    result   : r:int idx:[int] ad:bin(32)
+    result   : r:int idx:[int] ad:bin(32) [vo:float, only in a vertex round: vertex.py]
     abort    : r:int why:str
     VEC      : {dt:str ("<u8" | "<f8"), n:int, d:bin (n * 8 bytes, little-endian)}
 
@@ -31,7 +32,8 @@ Bodies (all keys required, no others allowed)::
 sealed payload is a binding header (binding.py) and the VEC map of its vector; an aggregate's
 envelope body is a binding header and its body, sealed to the base station.
 
-Decoding checks exact types (a bool is not an int, an int is not a float), rejects missing or
+Optional keys (``rf``, ``vx``, ``vo``) are left out when unset, so messages without them keep
+their bytes. Decoding checks exact types (a bool is not an int, an int is not a float), rejects missing or
 extra keys and any size mismatch, and raises :class:`CodecError` on anything malformed; it never
 unpickles. msgpack itself is given hard limits per container (:data:`ENVELOPE_LIMITS`,
 :data:`BODY_LIMITS`), so a frame declaring a million-key map or a huge string is refused at its
@@ -112,8 +114,12 @@ BODY_KEYS: dict[Kind, frozenset[str]] = {
 }
 
 
-REFINE_ANNOUNCE_KEYS = BODY_KEYS[Kind.ANNOUNCE] | {"rf"}
-"""A refinement round's announce: one key more, so other announces keep their bytes."""
+OPTIONAL_KEYS: dict[Kind, frozenset[str]] = {
+    Kind.ANNOUNCE: frozenset({"rf", "vx"}),
+    Kind.RESULT: frozenset({"vo"}),
+}
+"""Keys a body may carry on top of BODY_KEYS: a refinement's ``rf``, a vertex round's ``vx`` and
+its result's ``vo``. Left out when unset, so other messages keep their bytes."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -217,14 +223,18 @@ def _place(value: Any, what: str) -> Place:
 
 
 def _refinement(value: Any, what: str) -> Refinement:
-    if type(value) is not list or len(value) != 4:
-        raise CodecError(f"{what}: expected [round, digest, positions, span]")
-    rid, ad, idx, span = value
+    if type(value) is not list or len(value) not in (4, 5):
+        raise CodecError(f"{what}: expected [round, digest, positions, span] or [..., offset]")
+    rid, ad, idx, span = value[:4]
+    offset = value[4] if len(value) == 5 else None
     if type(rid) is not int or type(ad) is not bytes or type(idx) is not list or type(span) is not float:
         raise CodecError(f"{what}: expected [int, bin, [int], float]")
+    if len(value) == 5 and type(offset) is not float:  # a nil there would be a second encoding
+        raise CodecError(f"{what}: expected a float offset")
     if any(type(i) is not int for i in idx):
         raise CodecError(f"{what}: expected a list of int positions")
-    rf: Refinement = _build(Refinement, what, round_id=rid, announce_digest=ad, wire_indices=tuple(idx), span=span)
+    rf: Refinement = _build(Refinement, what, round_id=rid, announce_digest=ad, wire_indices=tuple(idx), span=span,
+                            offset=offset)  # fmt: skip
     return rf
 
 
@@ -265,9 +275,13 @@ def decode_vector(data: bytes) -> Vector:
 # ---------------------------------------------------------------- bodies
 
 
-def _announce_keys(raw: Any) -> frozenset[str]:
-    """A refinement's announce has one key more (``rf``); every other announce keeps its bytes."""
-    return REFINE_ANNOUNCE_KEYS if type(raw) is dict and "rf" in raw else BODY_KEYS[Kind.ANNOUNCE]
+def _keys(kind: Kind, raw: Any) -> frozenset[str]:
+    """The keys a body of ``kind`` must have: BODY_KEYS plus whichever optional ones it carries."""
+    keys = BODY_KEYS[kind]
+    optional = OPTIONAL_KEYS.get(kind)
+    if optional and type(raw) is dict:
+        keys = keys | {k for k in optional if k in raw}
+    return keys
 
 
 def _announce_obj(a: Announce) -> dict[str, Any]:
@@ -283,6 +297,10 @@ def _announce_obj(a: Announce) -> dict[str, Any]:
     if a.refines is not None:
         rf = a.refines
         obj["rf"] = [rf.round_id, rf.announce_digest, list(rf.wire_indices), float(rf.span)]
+        if rf.offset is not None:
+            obj["rf"].append(float(rf.offset))
+    if a.vertex:
+        obj["vx"] = True
     return obj
 
 
@@ -302,7 +320,17 @@ def _announce_from(m: dict[str, Any], what: str) -> Announce:
         timeout_s=_typed(m, "to", float, what), epoch=_typed(m, "ep", int, what),
         cost_bound=_typed(m, "cb", float, what),
         refines=_refinement(m["rf"], f"{what}.rf") if "rf" in m else None,
+        vertex=_flag(m, "vx", what),
     )  # fmt: skip
+
+
+def _flag(m: dict[str, Any], key: str, what: str) -> bool:
+    """An optional flag: absent, or exactly true (a false one would give a second encoding)."""
+    if key not in m:
+        return False
+    if m[key] is not True:
+        raise CodecError(f"{what}.{key}: expected true or no key")
+    return True
 
 
 def encode_body(message: Message) -> bytes:
@@ -322,6 +350,8 @@ def encode_body(message: Message) -> bytes:
                "an": None if message.announce is None else _announce_obj(message.announce)}  # fmt: skip
     elif isinstance(message, Result):
         obj = {"r": message.round_id, "idx": list(message.wire_indices), "ad": message.announce_digest}
+        if message.offset is not None:
+            obj["vo"] = float(message.offset)
     elif isinstance(message, Abort):
         obj = {"r": message.round_id, "why": message.reason}
     else:
@@ -344,14 +374,15 @@ def decode_body(kind: Kind, body: bytes) -> Message:
     """Decode a body of a known kind. Raises CodecError on anything malformed."""
     what = kind.value
     raw = unpack_limited(body, what, BODY_LIMITS)
-    m = _map(raw, _announce_keys(raw) if kind is Kind.ANNOUNCE else BODY_KEYS[kind], what)
+    m = _map(raw, _keys(kind, raw), what)
     r = _typed(m, "r", int, what)
     if kind is Kind.ANNOUNCE:
         return _announce_from(m, what)
     if kind is Kind.SEAT:
         places = tuple(_place(p, f"{what}.pl") for p in _typed(m, "pl", list, what))
         an = m["an"]
-        announce = None if an is None else _announce_from(_map(an, _announce_keys(an), f"{what}.an"), f"{what}.an")
+        inner = f"{what}.an"
+        announce = None if an is None else _announce_from(_map(an, _keys(Kind.ANNOUNCE, an), inner), inner)
         return _build(  # type: ignore[no-any-return]
             Seat, what, round_id=r, node=_typed(m, "node", str, what), index=_typed(m, "i", int, what),
             out=_str_list(m, "out", what), ins=_str_list(m, "in", what), path=_digests(m["path"], f"{what}.path"),
@@ -372,6 +403,7 @@ def decode_body(kind: Kind, body: bytes) -> Message:
     if kind is Kind.RESULT:
         return _build(  # type: ignore[no-any-return]
             Result, what, round_id=r, wire_indices=_int_list(m, "idx", what), announce_digest=_digest_field(m, what),
+            offset=_typed(m, "vo", float, what) if "vo" in m else None,
         )  # fmt: skip
     return _build(Abort, what, round_id=r, reason=_typed(m, "why", str, what))  # type: ignore[no-any-return]
 

@@ -106,6 +106,13 @@ def _check_digest(value: bytes) -> None:
         raise ValueError(f"announce digest must be {DIGEST_BYTES} bytes")
 
 
+def _check_offset(value: float | None) -> None:
+    # Half a step: where the vertex through a discrete minimum and its neighbours can lie (vertex.py).
+    if value is not None and (isinstance(value, bool) or not isinstance(value, float)
+                              or not (math.isfinite(value) and -0.5 <= value <= 0.5)):  # fmt: skip
+        raise ValueError("vertex offset must be a float in [-0.5, 0.5]")
+
+
 @dataclass(frozen=True, slots=True)
 class Vector:
     """A numeric vector on the wire: dtype tag and raw little-endian bytes (8 bytes/element)."""
@@ -147,10 +154,13 @@ class Refinement:
     announce_digest: bytes
     wire_indices: tuple[int, ...]
     span: float
+    offset: float | None = None
+    """The refined round's vertex offset, if it was a vertex round (its result's ``offset``)."""
 
     def __post_init__(self) -> None:
         _check_round(self.round_id)
         _check_digest(self.announce_digest)
+        _check_offset(self.offset)
         idx = self.wire_indices
         if not isinstance(idx, tuple) or not 0 < len(idx) <= MAX_GRID:
             raise ValueError("refined wire_indices must be a tuple of 1..MAX_GRID positions")
@@ -199,6 +209,8 @@ class Announce:
     refines: Refinement | None = None
     """Set in a refinement round: the round it zooms into (its grid_m is the refinement's m,
     its grid bounds the refined round's)."""
+    vertex: bool = False
+    """The result carries the vertex offset (mpccsas/vertex.py); never with a permuted mask."""
 
     def __post_init__(self) -> None:
         _check_round(self.round_id)
@@ -236,6 +248,10 @@ class Announce:
             raise ValueError("cost_bound must be a positive number")
         if self.refines is not None and self.refines.round_id >= self.round_id:
             raise ValueError("a refinement refines an earlier round")
+        if not isinstance(self.vertex, bool):
+            raise ValueError("vertex must be a bool")
+        if self.vertex and self.mask is MaskMode.GROUP_PERMUTED:
+            raise ValueError("a vertex needs the neighbours' order: not with mask group-permuted")
 
     @property
     def dtype(self) -> str:
@@ -366,9 +382,13 @@ class Result:
     announce_digest: bytes
     """Digest of the announce this result decides: a result never applies to another round's set
     (the announce's roster fixes the members, so the result need not list them)."""
+    offset: float | None = None
+    """In a vertex round (Announce.vertex), and only there: the vertex offset in grid steps
+    from the highest of ``wire_indices``, in [-1/2, 1/2] (mpccsas/vertex.py)."""
 
     def __post_init__(self) -> None:
         _check_round(self.round_id)
+        _check_offset(self.offset)
         idx = self.wire_indices
         if not isinstance(idx, tuple):
             raise ValueError("wire_indices must be a tuple")

@@ -17,7 +17,7 @@ mask (in ``group-permuted`` rounds nobody else can: the base station knows only 
 position). The refinement's announce names round r, its announce digest, its result's wire
 positions and the span, never the window; see mpccsas/vehicle.py.
 
-Pure: no I/O. Depends on grid and optimum only.
+Pure: no I/O. Depends on grid, optimum and vertex only.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ from .emissions import CostModel
 from .errors import ConfigError
 from .grid import SpeedGrid
 from .optimum import grid_optimum
+from .vertex import grid_vertex
 
 __all__ = ["MAX_SPAN", "Refine", "two_round_oracle", "zoom"]
 
@@ -77,9 +78,14 @@ def zoom(grid: SpeedGrid, index: int, span: float, m: int) -> SpeedGrid:
     return SpeedGrid(lo, hi, m)
 
 
-def two_round_oracle(models: Sequence[CostModel], grid: SpeedGrid, refine: Refine) -> tuple[float, float]:
+def two_round_oracle(
+    models: Sequence[CostModel], grid: SpeedGrid, refine: Refine, *, vertex: bool = False
+) -> tuple[float, float]:
     """What rounds r and r+1 must advise for these members: (the grid arg-min, the arg-min on the
-    grid zoomed around it); ties go to the highest speed in both, as in the protocol."""
-    index, first = grid_optimum(models, grid)
-    _, second = grid_optimum(models, zoom(grid, index, refine.span, refine.m))
+    grid zoomed around it); ties go to the highest speed in both, as in the protocol. With
+    ``vertex`` each is moved to its vertex (mpccsas/vertex.py); the zoom stays centred on round
+    r's grid arg-min, which is what the members know for sure."""
+    best = grid_vertex if vertex else grid_optimum
+    index, first = best(models, grid)
+    _, second = best(models, zoom(grid, index, refine.span, refine.m))
     return first, second

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from . import codec, masks, refine, ring, roster, sharing
+from . import codec, masks, refine, ring, roster, sharing, vertex
 from .binding import NO_DIGEST, Binding
 from .errors import AuthError, CodecError, LocalProtocolError, MpccsasError, RemoteProtocolError
 from .events import Accepted, Advice, Clipped, Output, Phase, Refused, Rejected, RoundFailed, Sealer
@@ -443,6 +443,8 @@ class ParticipantMachine:
             raise self._error("result does not answer this round's announce", res)
         if res.wire_indices[-1] >= r.announce.grid_m:
             raise self._error("result index outside the grid", res)
+        if (res.offset is not None) != r.announce.vertex:
+            raise self._error("result's vertex offset does not match the announce", res)
         r.phase = Phase.DONE
         r.ended_by = res
         accepted = [Accepted(res.round_id, "result", self.base_id, index=res.wire_indices)] if self.transcript else []
@@ -635,7 +637,7 @@ class VehicleMachine(ParticipantMachine):
             return []
         out: list[Output] = []
         if prev.phase is Phase.AWAITING_RESULT:
-            out = self._on_result(Result(ref.round_id, ref.wire_indices, ref.announce_digest), now)
+            out = self._on_result(Result(ref.round_id, ref.wire_indices, ref.announce_digest, ref.offset), now)
         index = max(prev.mask.grid_index(i) for i in ref.wire_indices)
         first = prev.announce
         grid = SpeedGrid(first.grid_lo_kmh, first.grid_hi_kmh, first.grid_m)
@@ -717,7 +719,7 @@ class VehicleMachine(ParticipantMachine):
         a = r.announce
         # The highest speed among the tied minima: the oracle's rule (optimum.argmin_highest).
         index = max(r.mask.grid_index(i) for i in res.wire_indices)
-        speed = float(_speeds(r)[index])
+        speed = vertex.advised_speed(_speeds(r), index, res.offset or 0.0)
         if self._policy is not None and not self._policy.advice_allowed(speed):
             return [Refused(a.round_id, "advice_band")]
         return [Advice(a.round_id, speed, index, None if a.refines is None else a.refines.round_id)]
@@ -747,11 +749,11 @@ def _refine_problem(prev: _Round | None, a: Announce) -> str | None:
         return "refine_terms"
     if prev.phase is Phase.DONE:
         got = prev.ended_by
-        if not isinstance(got, Result) or got.wire_indices != ref.wire_indices:
+        if not isinstance(got, Result) or (got.wire_indices, got.offset) != (ref.wire_indices, ref.offset):
             return "refine_result"  # the announce contradicts the result we took
     elif prev.phase is not Phase.AWAITING_RESULT:
         return "refine_member"  # we did not share in it, or it ended without a result for us
-    if ref.wire_indices[-1] >= first.grid_m:
+    if ref.wire_indices[-1] >= first.grid_m or (ref.offset is not None) != first.vertex:
         return "refine_result"
     return None
 

@@ -237,7 +237,8 @@ def _collect_measured(
 
 def _agrees(record: dict[str, Any]) -> bool:
     advised, oracle = record["advised_speed_kmh"], record["oracle_speed_kmh"]
-    return advised is not None and oracle is not None and abs(advised - oracle) <= SPEED_TOLERANCE_KMH
+    tolerance = max(SPEED_TOLERANCE_KMH, record.get("oracle_tolerance_kmh", 0.0))
+    return advised is not None and oracle is not None and abs(advised - oracle) <= tolerance
 
 
 def _overlapped(views: dict[int, RoundView], round_ids: Sequence[int]) -> int:

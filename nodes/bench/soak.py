@@ -68,7 +68,8 @@ class Killer(threading.Thread):
 
 def _wrong(record: dict[str, Any]) -> bool:
     advised, oracle = record["advised_speed_kmh"], record["oracle_speed_kmh"]
-    return advised is None or oracle is None or abs(advised - oracle) > 1e-6
+    tolerance = max(1e-6, record.get("oracle_tolerance_kmh", 0.0))
+    return advised is None or oracle is None or abs(advised - oracle) > tolerance
 
 
 def soak(

@@ -28,7 +28,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from mpccsas.emissions import CostModel
-from nodes.launch.demo_report import build_report, draw_plots
+from nodes.launch.demo_report import build_report, draw_plots, off_oracle
 from nodes.launch.fleet import Fleet
 from nodes.net.lifecycle import EVENT_PREFIX
 from nodes.net.zone_config import ZoneConfig
@@ -116,7 +116,7 @@ def build_corridor_report(
         rows = [r for r in report["rounds_detail"] if r["zone"] == zone.zone]
         ok = [r for r in rows if r["status"] == "ok"]
         lat = [r["latency_ms"] for r in ok if r.get("latency_ms") is not None]
-        wrong = [r for r in ok if r.get("oracle_kmh") is not None and r["advised_kmh"] != r["oracle_kmh"]]
+        wrong = [r for r in ok if off_oracle(r)]
         span = spans[zone.zone]
         report["zones"].append({
             "id": zone.zone, "start_m": span.start_m, "end_m": span.end_m,

@@ -19,10 +19,17 @@ import numpy as np
 
 from mpccsas.emissions import CostModel
 from mpccsas.optimum import continuous_optimum, cost_accuracy, grid_optimum, total_cost
-from nodes.launch.fleet import Fleet
+from mpccsas.vertex import grid_vertex
+from nodes.launch.fleet import Fleet, oracle_tolerance
 from nodes.net.zone_config import ZoneConfig
 from nodes.roles.observer import RoundView
 from nodes.sumo.highway_config import HighwayConfig
+
+
+def off_oracle(row: dict[str, Any]) -> bool:
+    """Whether an ok round's advice lies further from its oracle than the zone allows."""
+    oracle = row.get("oracle_kmh")
+    return oracle is not None and abs(row["advised_kmh"] - oracle) > row["oracle_tolerance_kmh"]
 
 
 def _pct(values: list[float], q: float) -> float:
@@ -48,7 +55,8 @@ def _round_rows(views: dict[int, RoundView], car_type: dict[str, str], models: d
             row["advised_kmh"] = s_hat
             ms = [models[car_type[m]] for m in members if m in car_type]
             if s_hat is not None and len(ms) == len(members):
-                row["oracle_kmh"] = grid_optimum(ms, grid)[1]
+                row["oracle_kmh"] = (grid_vertex if zone.round.vertex else grid_optimum)(ms, grid)[1]
+                row["oracle_tolerance_kmh"] = oracle_tolerance(zone.round.vertex)
                 best = continuous_optimum(ms, grid.lo_kmh, grid.hi_kmh)
                 row["optimum_kmh"] = best.speed_kmh
                 if float(total_cost(ms, np.array([best.speed_kmh]))[0]) > 0:
@@ -70,7 +78,7 @@ def build_report(*, scenario: str, cfg: HighwayConfig, zone: ZoneConfig, seed: i
     ok = [r for r in rows if r["status"] == "ok"]
     lat = [r["latency_ms"] for r in ok if r.get("latency_ms") is not None]
     accs = [r["cost_accuracy"] for r in ok if "cost_accuracy" in r]
-    wrong = [r["round"] for r in ok if r.get("oracle_kmh") is not None and r["advised_kmh"] != r["oracle_kmh"]]
+    wrong = [r["round"] for r in ok if off_oracle(r)]
     b, a = baseline["summary"]["total"], advised["summary"]["total"]
     saving = 100.0 * (1.0 - a["co2_g_per_km"] / b["co2_g_per_km"]) if b["co2_g_per_km"] else float("nan")
     return {

@@ -22,6 +22,7 @@ from mpccsas.emissions import CostModel
 from mpccsas.errors import ConfigError, CostModelError
 from mpccsas.optimum import continuous_optimum, cost_accuracy, grid_optimum, speed_accuracy
 from mpccsas.refine import two_round_oracle
+from mpccsas.vertex import ORACLE_TOLERANCE_KMH, grid_vertex
 from nodes.launch.procs import Proc, ProcError
 from nodes.launch.starter import METHODS, Starter
 from nodes.net import keys as keyfiles
@@ -349,8 +350,10 @@ class Fleet:
             refine = self.zone.round.refine
             # A refinement's oracle: the arg-min on the grid zoomed around the refined round's
             # oracle (that round's own record checks that its advice was that oracle).
-            oracle = (two_round_oracle(models, self.zone.round.grid, refine)[1] if refined and refine is not None
-                      else grid_optimum(models, self.zone.round.grid)[1])  # fmt: skip
+            vx = self.zone.round.vertex
+            oracle = (two_round_oracle(models, self.zone.round.grid, refine, vertex=vx)[1]
+                      if refined and refine is not None
+                      else (grid_vertex if vx else grid_optimum)(models, self.zone.round.grid)[1])  # fmt: skip
             if advised is not None:
                 accuracy = self._accuracy(tuple(sorted(members)), advised)
         return {
@@ -362,6 +365,7 @@ class Fleet:
             "t_announce": rep.get("t_announce"), "t_end": rep.get("t_end"),
             "adopted": {m: a["speed"] for m, a in view.advice.items()},
             "refined": refined, "refines": refines if refined else None, **accuracy,
+            "oracle_tolerance_kmh": oracle_tolerance(self.zone.round.vertex),
         }  # fmt: skip
 
     def _accuracy(self, members: tuple[str, ...], advised: float) -> dict[str, float]:
@@ -378,6 +382,22 @@ class Fleet:
             }
         except (ValueError, CostModelError):
             return {}  # costs that are not positive: the ratios say nothing
+
+
+EXACT_KMH = 1e-9
+"""How far a grid round's advice may lie from its oracle: they are the same grid point."""
+
+
+def oracle_tolerance(vertex: bool) -> float:
+    """fleet.json's ``oracle_tolerance_kmh``: how far a round's advice may lie from its oracle."""
+    return ORACLE_TOLERANCE_KMH if vertex else EXACT_KMH
+
+
+def matches_oracle(record: dict[str, Any]) -> bool:
+    """Whether a fleet.json round record's advice is its oracle's (never, if either is missing)."""
+    advised, oracle = record["advised_speed_kmh"], record["oracle_speed_kmh"]
+    tolerance = record.get("oracle_tolerance_kmh", EXACT_KMH)
+    return advised is not None and oracle is not None and abs(advised - oracle) <= tolerance
 
 
 def record_finished(fleet: Fleet, observer: Observer, done: dict[int, dict[str, Any]]) -> list[dict[str, Any]]:
@@ -507,8 +527,7 @@ def run(args: argparse.Namespace) -> int:
         return 1
     ok = [r for r in records if r["status"] == "ok"]
     lat = sorted(r["latency_ms"] for r in ok)
-    wrong = [r for r in ok if r["advised_speed_kmh"] is None or r["oracle_speed_kmh"] is None
-             or abs(r["advised_speed_kmh"] - r["oracle_speed_kmh"]) > 1e-9]  # fmt: skip
+    wrong = [r for r in ok if not matches_oracle(r)]
     console.print(
         f"{len(ok)} ok rounds, {len(records) - len(ok)} aborted; advised {ok[-1]['advised_speed_kmh']} km/h; "
         f"latency p50 {lat[len(lat) // 2]:.2f} ms, max {lat[-1]:.2f} ms; rounds not matching the oracle: {len(wrong)}"

@@ -19,6 +19,8 @@ rule. Example (configs/paper_case1.toml)::
     cost_bound = 1.0e6      # public bound on |f_i(s)|: proves the ring sum cannot overflow
     refine = {m = 10, span = 0.5}  # optional: a second round of m points over [s - w, s + w]
                             # around the first round's answer s, w = span steps of the first grid
+    vertex = false          # true: advise the vertex of the parabola through the arg-min and its
+                            # neighbours (between grid points; not with mask group-permuted)
 
     [graph]
     topology = "ring"       # ring | complete | random-out | bridge
@@ -174,8 +176,8 @@ def parse(data: dict[str, Any], name: str = "<config>", zone_id: str | None = No
     rnd = data.get("round", {})
     graph = data.get("graph", {})
     _only(zone, {"id", "period_s", "timeout_s"}, "zone")
-    _only(rnd, {"m", "lo_kmh", "hi_kmh", "arithmetic", "mask", "mapping", "frac_bits", "cost_bound", "refine"},
-          "round")  # fmt: skip
+    _only(rnd, {"m", "lo_kmh", "hi_kmh", "arithmetic", "mask", "mapping", "frac_bits", "cost_bound", "refine",
+                "vertex"}, "round")  # fmt: skip
     _only(graph, {"topology", "out_degree", "seed"}, "graph")
     corridor = corridor_ids(data)
     if corridor:
@@ -215,6 +217,7 @@ def parse(data: dict[str, Any], name: str = "<config>", zone_id: str | None = No
         timeout_s=float(_get(zone, "timeout_s", (int, float), "zone", 2.0)),
         cost_bound=float(_get(rnd, "cost_bound", (int, float), "round", 1.0e6)),
         refine=_refine(rnd.get("refine")),
+        vertex=_get(rnd, "vertex", bool, "round", False),
     )  # fmt: skip
     topology = _get(graph, "topology", str, "graph", "ring")
     if topology not in TOPOLOGIES:
