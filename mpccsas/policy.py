@@ -47,6 +47,9 @@ class Policy:
     refine: Refine | None = None
     """The zone's ``[round] refine``: a refinement round must repeat its m and span (None, with a
     zone grid given: refinement rounds are refused)."""
+    vertex: bool | None = None
+    """The zone's ``[round] vertex``: an announce must say the same (None: not checked). A vertex
+    tells the members one more ratio of the summed curve (mpccsas/vertex.py)."""
 
     def __post_init__(self) -> None:
         if not self.masks:
@@ -79,6 +82,8 @@ class Policy:
             return "cost_bound"
         if self.arithmetic is not None and a.arithmetic is not self.arithmetic:
             return "arithmetic"
+        if self.vertex is not None and a.vertex is not self.vertex:
+            return "vertex"
         if a.mask is MaskMode.AFFINE and self.mapping is not None and (a.affine_a, a.affine_b) != self.mapping:
             return "mapping"
         if a.n_members < self.min_members:

@@ -107,13 +107,13 @@ class ZoneConfig:
 
     def vehicle_policy(self, graph_check: GraphCheck | None = None) -> Policy:
         """The policy a vehicle of this zone holds: ``[policy]``, and ``[round]``'s public
-        parameters (grid, cost bound, arithmetic, mapping), which an announce must repeat."""
+        parameters (grid, cost bound, arithmetic, mapping, vertex), which an announce must repeat."""
         r, p = self.round, self.policy
         band = p.advice_kmh or (r.grid.lo_kmh, r.grid.hi_kmh)
         return Policy(
             masks=p.masks, min_members=p.min_members, min_out=p.min_out, advice_kmh=band, zone=r.zone,
             grid=r.grid, cost_bound=r.cost_bound, arithmetic=r.arithmetic, mapping=(r.affine_a, r.affine_b),
-            graph_check=graph_check, refine=r.refine,
+            graph_check=graph_check, refine=r.refine, vertex=r.vertex,
         )  # fmt: skip
 
     def vehicle_ids(self) -> list[tuple[str, str]]:

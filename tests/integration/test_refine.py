@@ -46,3 +46,30 @@ def test_fleet_with_refinement_reaches_the_refined_accuracy(procs: ProcSet, rout
         assert r["cost_accuracy"] >= 0.99999 and r["speed_accuracy"] > 0.998
         assert r["speed_accuracy"] > first["speed_accuracy"] + 0.05  # M = 10 alone: 0.9386
         assert set(r["adopted"]) == set(r["members"])
+
+
+@pytest.mark.timeout(150)
+def test_fleet_with_refinement_and_vertex_advises_between_grid_points(procs: ProcSet, router: Router,
+                                                                      tmp_path: Path) -> None:  # fmt: skip
+    """``[round] vertex = true`` on real processes: both rounds' advice is the vertex of the
+    parabola through the members' sum, off the grid, and the refinement reaches the issue's 0.999."""
+    path = refine_config(tmp_path, "group")
+    path.write_text(path.read_text().replace("m = 10\n", "m = 10\nvertex = true\n", 1))
+    out = tmp_path / "fleet"
+    argv = python_argv("nodes.cli", "fleet", "--config", str(path), "--connect", router.endpoint,
+                       "--rounds", "4", "--period", "0.2", "--out", str(out))  # fmt: skip
+    cli = procs.spawn(argv, "fleet")
+    assert cli.wait(120.0) == 0, cli.stderr_tail()
+    rounds = json.loads((out / "fleet.json").read_text())["rounds"]
+    ok = {r["round"]: r for r in rounds if r["status"] == "ok"}
+    refined = [r for r in ok.values() if r["refined"]]
+    assert refined, [(r["round"], r["status"]) for r in rounds]
+    grid = [5.0 + 15.0 * k for k in range(10)]
+    for r in ok.values():
+        assert r["oracle_tolerance_kmh"] == 1e-3 and r["advice_agree"] and set(r["adopted"]) == set(r["members"])
+        assert abs(r["advised_speed_kmh"] - r["oracle_speed_kmh"]) <= 1e-3
+    for r in refined:
+        first = ok[r["refines"]]
+        assert min(abs(first["advised_speed_kmh"] - s) for s in grid) > 0.5  # off the first grid
+        assert first["speed_accuracy"] > 0.98  # the grid point alone: 0.9386
+        assert r["speed_accuracy"] >= 0.999 and r["cost_accuracy"] >= 0.99999

@@ -227,3 +227,15 @@ def test_a_result_whose_offset_does_not_match_the_announce_gives_no_advice(annou
     out = link.run_round(ids, Digraph.ring(ids))
     assert not out.advice
     assert len(out.rejected) == len(ids) and all("vertex offset" in r.reason for r in out.rejected)
+
+
+@pytest.mark.parametrize("zone_vertex,announced,refused", [(True, True, None), (True, False, "vertex"),
+                                                           (False, True, "vertex"), (None, True, None)])  # fmt: skip
+def test_the_vehicle_policy_holds_the_zones_vertex_term(zone_vertex: bool | None, announced: bool,
+                                                        refused: str | None) -> None:  # fmt: skip
+    from mpccsas.messages import Seat
+    from mpccsas.policy import Policy
+
+    seat = Seat(3, "a", 0, ("b",), ("b",), (), (), ())
+    a = announce(vertex=announced, n_members=3, n_contributors=3)
+    assert Policy(masks=frozenset(MaskMode), vertex=zone_vertex).refusal(a, seat) == refused
