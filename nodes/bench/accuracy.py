@@ -1,9 +1,10 @@
 """bench.json ``accuracy``: the paper's case 3 (20 vehicles of each Table I type on a ring)
 against the true continuous optimum, one round at M = 10, 20, ..., 100 beside a round at M = 10
-and its refinement (mpccsas/refine.py) at m = 10: what the second round buys and costs.
+and its refinement (mpccsas/refine.py) at m = 10: what the second round buys and costs; and the
+vertex advice (mpccsas/vertex.py) at the smallest and largest M and at 10 + 10.
 
 Every row runs over the fake link with the real codec, signatures and sealing, all machines in
-this process. Rows: ``{M, refine, speed_accuracy, cost_accuracy, bytes}`` (``bytes``: every frame
+this process. Rows: ``{M, refine, vertex, speed_accuracy, cost_accuracy, bytes}`` (``bytes``: every frame
 of the round, or of both rounds, as sent), plus ``mask``, ``advised_speed_kmh``, ``messages``,
 ``wall_ms`` (the round or both rounds run in this process on one core, the deployment's first
 round, which pays the key agreements, left out), ``true_optimum_kmh`` and, in refined rows,
@@ -54,9 +55,9 @@ def _speed(outcome: RoundOutcome, n: int) -> float:
     return speeds.pop()
 
 
-def _row(per_type: int, m: int, mask: MaskMode, refine: Refine | None, best: float) -> dict[str, Any]:
+def _row(per_type: int, m: int, mask: MaskMode, refine: Refine | None, vertex: bool, best: float) -> dict[str, Any]:
     params = RoundParams(grid=SpeedGrid(5.0, 140.0, m), mask=mask, affine_a=MAPPING[0], affine_b=MAPPING[1],
-                         refine=refine)  # fmt: skip
+                         refine=refine, vertex=vertex)  # fmt: skip
     link, ids = _deploy(per_type, params, SEED + m)
     graph = Digraph.ring(ids)
     models = [mdl for _, mdl in paper_fleet(per_type)]
@@ -71,7 +72,7 @@ def _row(per_type: int, m: int, mask: MaskMode, refine: Refine | None, best: flo
         raise RuntimeError("the refinement round was not started")
     speed = _speed(outcomes[-1], len(ids))
     row: dict[str, Any] = {
-        "M": m, "refine": refine is not None, "mask": mask.value, "advised_speed_kmh": speed,
+        "M": m, "refine": refine is not None, "vertex": vertex, "mask": mask.value, "advised_speed_kmh": speed,
         "speed_accuracy": optimum.speed_accuracy(speed, best),
         "cost_accuracy": optimum.cost_accuracy(models, speed, best),
         "bytes": sum(sum(o.bytes_by_kind.values()) for o in outcomes),
@@ -88,14 +89,18 @@ def measure(
     """The ``accuracy`` rows (see the module docstring). ``per_type``: vehicles per type."""
     models = [mdl for _, mdl in paper_fleet(per_type)]
     best = optimum.continuous_optimum(models, 5.0, 140.0).speed_kmh
-    plans: list[tuple[int, MaskMode, Refine | None]] = [(m, MaskMode.AFFINE, None) for m in ms]
-    plans += [(REFINE.m, MaskMode.AFFINE, REFINE), (REFINE.m, MaskMode.GROUP_PERMUTED, REFINE)]
+    plans: list[tuple[int, MaskMode, Refine | None, bool]] = [(m, MaskMode.AFFINE, None, False) for m in ms]
+    plans += [(REFINE.m, MaskMode.AFFINE, REFINE, False), (REFINE.m, MaskMode.GROUP_PERMUTED, REFINE, False)]
+    # The vertex (mpccsas/vertex.py) beside the grid: the smallest and largest grids, and 10 + 10.
+    plans += [(min(ms), MaskMode.AFFINE, None, True), (max(ms), MaskMode.AFFINE, None, True),
+              (REFINE.m, MaskMode.AFFINE, REFINE, True)]  # fmt: skip
     rows = []
-    for m, mask, refine in plans:
+    for m, mask, refine, vertex in plans:
         if progress is not None:
-            progress(f"accuracy: M={m}{f' + {refine.m}' if refine else ''} ({mask.value})")
-        rows.append({**_row(per_type, m, mask, refine, best), "true_optimum_kmh": best})
-    widest = next((r for r in rows if r["M"] == max(ms) and not r["refine"]), None)
+            what = f"M={m}{f' + {refine.m}' if refine else ''} ({mask.value}{', vertex' if vertex else ''})"
+            progress(f"accuracy: {what}")
+        rows.append({**_row(per_type, m, mask, refine, vertex, best), "true_optimum_kmh": best})
+    widest = next((r for r in rows if r["M"] == max(ms) and not r["refine"] and not r["vertex"]), None)
     for r in rows:
         if r["refine"] and widest is not None:
             r["bytes_vs_m100"] = r["bytes"] / widest["bytes"]

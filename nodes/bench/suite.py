@@ -45,7 +45,8 @@ bench.json keys:
   and a vehicle cut off by the network (``partition_excluded_s``; None and ``partition_skipped``
   without network namespaces); see nodes.bench.faults.
 - ``accuracy``: paper case 3 against its true optimum, one round at M = 10..100 and M = 10 with a
-  refinement of 10 (mpccsas/refine.py): ``[{M, refine, speed_accuracy, cost_accuracy, bytes, ...}]``;
+  refinement of 10 (mpccsas/refine.py), with and without the vertex (mpccsas/vertex.py):
+  ``[{M, refine, vertex, speed_accuracy, cost_accuracy, bytes, ...}]``;
   see nodes.bench.accuracy.
 - ``host``: cpus, versions, load averages at start and end, timestamp. ``config``, ``wall_s``,
   ``errors`` (measurements that failed; the exit code is then 1) and ``router_endpoint``.

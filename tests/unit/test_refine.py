@@ -325,10 +325,15 @@ def test_the_accuracy_bench_rows() -> None:
     from nodes.bench import accuracy
 
     rows = accuracy.measure(per_type=1, ms=(10, 100))
-    assert [(r["M"], r["refine"], r["mask"]) for r in rows] == [
-        (10, False, "affine"), (100, False, "affine"), (10, True, "affine"), (10, True, "group-permuted")
+    assert [(r["M"], r["refine"], r["vertex"], r["mask"]) for r in rows] == [
+        (10, False, False, "affine"), (100, False, False, "affine"), (10, True, False, "affine"),
+        (10, True, False, "group-permuted"), (10, False, True, "affine"), (100, False, True, "affine"),
+        (10, True, True, "affine"),
     ]  # fmt: skip
-    plain10, plain100, refined, permuted = rows
+    plain10, plain100, refined, permuted, vertex10, vertex100, vertex_refined = rows
+    for grid_row, vertex_row in ((plain10, vertex10), (plain100, vertex100), (refined, vertex_refined)):
+        assert vertex_row["speed_accuracy"] > grid_row["speed_accuracy"]
+    assert vertex_refined["bytes_vs_m100"] == vertex_refined["bytes"] / plain100["bytes"]
     assert refined["speed_accuracy"] > plain10["speed_accuracy"] and refined["cost_accuracy"] > 0.99999
     assert refined["advised_speed_kmh"] == permuted["advised_speed_kmh"]
     assert refined["messages"] == 2 * plain10["messages"] and refined["bytes"] > plain10["bytes"]
