@@ -87,13 +87,14 @@ class Accepted:
 
     ``values``: the vector (ring elements as unsigned ints, or reals) of a share or aggregate,
     or the bytes of a group key;
-    ``index``: the wire positions of a result."""
+    ``index``: the wire positions of a result; ``offset``: a vertex result's offset."""
 
     round_id: int
     kind: str
     sender: str
     values: tuple[int | float, ...] = ()
     index: tuple[int, ...] = ()
+    offset: float | None = None
 
     def to_json(self) -> dict[str, object]:
         record: dict[str, object] = {"round": self.round_id, "kind": self.kind, "sender": self.sender}
@@ -101,6 +102,8 @@ class Accepted:
             record["values"] = list(self.values)
         if self.kind == "result":
             record["index"] = list(self.index)
+            if self.offset is not None:
+                record["offset"] = self.offset
         return record
 
 

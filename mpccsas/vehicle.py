@@ -447,7 +447,8 @@ class ParticipantMachine:
             raise self._error("result's vertex offset does not match the announce", res)
         r.phase = Phase.DONE
         r.ended_by = res
-        accepted = [Accepted(res.round_id, "result", self.base_id, index=res.wire_indices)] if self.transcript else []
+        accepted = ([Accepted(res.round_id, "result", self.base_id, index=res.wire_indices, offset=res.offset)]
+                    if self.transcript else [])  # fmt: skip
         return [*accepted, *self._advice(r, res)]
 
     def _on_abort(self, ab: Abort, now: float) -> list[Output]:

@@ -2,7 +2,7 @@
 
 ``{"round": int, "kind": "announce"|"share"|"aggregate"|"result"|"abort"|"groupkey", "sender":
 str, "values": [...] (shares and aggregates: ring elements as unsigned ints; a group key: its
-32 bytes), "index": [...] (results)}``
+32 bytes), "index": [...] (results), "offset": float (a vertex result's)}``
 per line. A share's values are what the party decrypted: the transcript holds exactly what that
 party learnt, so an audit can replay an attack over it (tests/integration/test_transcripts.py).
 """

@@ -204,6 +204,7 @@ def test_a_member_that_missed_a_vertex_result_takes_the_offset_from_the_refineme
     # the round it refines: the victim adopted that round's vertex advice from the announce
     took = [t for t in second.transcripts[victim] if t.kind == "result"]
     assert first.decided is not None and took[0].round_id == first.decided.round_id
+    assert all(t.offset is not None and t.to_json()["offset"] == t.offset for t in took)  # what the member learnt
     assert len({a.speed_kmh for a in second.advice.values()}) == 1
 
 
