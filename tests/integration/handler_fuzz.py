@@ -13,6 +13,7 @@ Prints one ``EVENT {"event": "fuzzed", "frames": {...}, "escaped": [...], "rejec
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import tempfile
@@ -116,6 +117,8 @@ class Targets:
                 Binding("nack", ZONE, 1, IDS[0], IDS[1], ad), b""))),
             rings[IDS[0]].pack(Aggregate(1, IDS[0], vec, "base", ad)),
             rings["base"].pack(Result(1, (2,), ad)), rings["base"].pack(Abort(1, "x")),
+            rings["base"].pack(Result(1, (2,), ad, 0.25)),  # a vertex result (mpccsas/vertex.py)
+            rings["base"].pack(dataclasses.replace(a, vertex=True)),
             *(rings["base"].pack(seat) for seat in seats),
             reports.seal_advice(rings[IDS[0]], "launcher", 1, {"r": 1, "speed": 50.0, "idx": 2, "t": 0.0}),
             reports.seal_advice(rings[IDS[0]], "bridge", 1, {"r": 1, "speed": 50.0, "idx": 2, "t": 0.0}),

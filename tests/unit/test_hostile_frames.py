@@ -8,6 +8,7 @@ truncations and bit flips of genuine frames, envelopes re-wrapped around another
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import time
 from typing import Any
 
@@ -43,6 +44,8 @@ def _genuine() -> list[bytes]:
         RINGS["a"].pack(share),
         RINGS["a"].pack(Aggregate(1, "a", VEC, "base", AD)),
         RINGS["base"].pack(Result(1, (3,), AD)),
+        RINGS["base"].pack(Result(1, (3,), AD, -0.5)),  # a vertex result (mpccsas/vertex.py)
+        RINGS["base"].pack(dataclasses.replace(ANNOUNCE, vertex=True)),
         RINGS["base"].pack(SEAT),
         RINGS["base"].pack(Abort(1, "x")),
     ]
