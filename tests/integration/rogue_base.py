@@ -4,7 +4,8 @@ It holds the zone's genuine base key (so every announce it signs verifies), wait
 vehicles' member tokens, then announces, one after the other, the rounds a curious base would
 use to read curves: a one-member round under the public mask a=1, b=0; a downgrade from the
 zone's group mask to affine; a graph in which every member's only out-neighbour is the dummy;
-a 2-point grid; a probing cost_bound; an edited graph. After each it listens for a while on
+a 2-point grid; a probing cost_bound; a vertex (mpccsas/vertex.py) the zone does not use; an
+edited graph. After each it listens for a while on
 ``share/*`` and ``aggregate`` and counts what the vehicles sent for that round. Last comes one
 honest announce (the control: the vehicles must take part in it, or the test proves nothing).
 
@@ -107,6 +108,9 @@ def main(argv: list[str] | None = None) -> int:
         attacks.append(("2-point grid", cheat(probe, grid_m=2, grid_lo_kmh=70.0, grid_hi_kmh=71.0)))
         probe = announce(ids, build_graph(ids, zone.graph, machine.next_round_id, None))
         attacks.append(("cost_bound probe", cheat(probe, cost_bound=512.0)))
+        probe = announce(ids, build_graph(ids, zone.graph, machine.next_round_id, None))
+        # one ratio of the summed curve more to the members, in a zone that does not use it
+        attacks.append(("a vertex the zone does not use", cheat(probe, mask=MaskMode.GROUP, vertex=True)))
         edited = {v: [ids[i - 1]] for i, v in enumerate(ids)}  # the ring reversed: no member's configured edge
         attacks.append(("graph edit", announce(ids, Digraph.from_edges(ids, edited))))
         attacks.append(("honest control", announce(ids, build_graph(ids, zone.graph, machine.next_round_id, None))))

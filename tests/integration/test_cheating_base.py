@@ -31,6 +31,7 @@ ATTACKS = {
     "every member shares only with the dummy": "policy_out_neighbours",
     "2-point grid": "policy_grid",
     "cost_bound probe": "policy_cost_bound",
+    "a vertex the zone does not use": "policy_vertex",
     "graph edit": "policy_graph",
 }
 
