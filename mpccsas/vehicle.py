@@ -597,6 +597,11 @@ class VehicleMachine(ParticipantMachine):
     every other member, bound to the round's announce, which the others wait for before they
     share. A key is never reused, so a vehicle that left cannot compute any later round's mask
     (the cost: one sealed message per member and one hop per round).
+
+    ``cost`` is taken to be a pure function of speed (every model in mpccsas.emissions is): its
+    checked vector is kept per grid and cost bound, and in affine rounds, whose mask is public
+    and fixed, so is the encoded ring vector, since a member pays 10-20 us of CPU for each small
+    numpy call when it wakes cold for a frame. ``pure_cost=False`` evaluates it every round.
     """
 
     def __init__(
@@ -610,12 +615,18 @@ class VehicleMachine(ParticipantMachine):
         real_rng: np.random.Generator | None = None,
         policy: Policy | None = None,
         resend_s: float | None = None,
+        pure_cost: bool = True,
     ) -> None:
         super().__init__(node_id, base_id, sealer, resend_s=resend_s)
         self._cost = cost
         self._draw = draw
         self._real_rng = real_rng
         self._policy = policy
+        self._pure_cost = pure_cost
+        self._costs: dict[tuple[bytes, float], tuple[F64, int]] = {}
+        """(grid bytes, cost bound) -> the checked, clipped vector and how many points were clipped."""
+        self._encoded: dict[tuple[bytes, float, float, float, int], NDArray[np.uint64]] = {}
+        """(grid bytes, cost bound, a, b, frac bits) -> an affine round's ring vector."""
 
     def _refusal(self, a: Announce, seat: Seat) -> str | None:
         policy = None if self._policy is None else self._policy.refusal(a, seat)
@@ -648,18 +659,8 @@ class VehicleMachine(ParticipantMachine):
 
     def _start(self, r: _Round) -> list[Output]:
         a = r.announce
-        speeds = _speeds(r)
-        values = np.asarray(self._cost(speeds), dtype=np.float64)
-        if values.shape != speeds.shape or not np.all(np.isfinite(values)):
-            raise LocalProtocolError("cost model returned a malformed vector", round_id=a.round_id,
-                                     sender=self.node_id, phase=r.phase.value)  # fmt: skip
-        out: list[Output] = []
-        over = int(np.count_nonzero(np.abs(values) > a.cost_bound))
-        if over:
-            # Clipped, never a reason to sit out: skipping rounds whose bound the cost exceeds
-            # would let a base station bisect on cost_bound and read f(s) point by point.
-            values = np.clip(values, -a.cost_bound, a.cost_bound)
-            out.append(Clipped(a.round_id, over))
+        values, over = self._checked_cost(r)
+        out: list[Output] = [Clipped(a.round_id, over)] if over else []
         r.values = values
         if a.mask is MaskMode.AFFINE:
             return [*out, *self._share(r, None)]
@@ -678,6 +679,47 @@ class VehicleMachine(ParticipantMachine):
                 r.sent.setdefault(member, []).append(gk)
                 out.append(gk)
         return [*out, *self._share(r, key)]
+
+    def _checked_cost(self, r: _Round) -> tuple[F64, int]:
+        """Our cost on the round's grid, clipped to its bound, and the number of points clipped."""
+        a = r.announce
+        speeds = _speeds(r)
+        key = (speeds.tobytes(), a.cost_bound)
+        known = self._costs.get(key) if self._pure_cost else None
+        if known is not None:
+            return known
+        values = np.asarray(self._cost(speeds), dtype=np.float64)
+        if values.shape != speeds.shape or not np.all(np.isfinite(values)):
+            raise LocalProtocolError("cost model returned a malformed vector", round_id=a.round_id,
+                                     sender=self.node_id, phase=r.phase.value)  # fmt: skip
+        over = int(np.count_nonzero(np.abs(values) > a.cost_bound))
+        if over:
+            # Clipped, never a reason to sit out: skipping rounds whose bound the cost exceeds
+            # would let a base station bisect on cost_bound and read f(s) point by point.
+            values = np.clip(values, -a.cost_bound, a.cost_bound)
+        if self._pure_cost:
+            values = values.copy()  # ours alone: the model may hand out an array it keeps
+            values.flags.writeable = False
+            if len(self._costs) >= _CACHED_GRIDS:
+                self._costs.clear()  # a zone uses one grid (two with a refinement): rarely reached
+            self._costs[key] = (values, over)
+        return values, over
+
+    def _encoded_masked(self, r: _Round, mask: masks.Mask) -> NDArray[np.uint64]:
+        """Our masked ring vector; an affine round's is the same every round on the same terms."""
+        a = r.announce
+        assert r.values is not None
+        if a.mask is not MaskMode.AFFINE or not self._pure_cost:
+            return encode_masked(a, mask, r.values)
+        key = (_speeds(r).tobytes(), a.cost_bound, a.affine_a, a.affine_b, a.frac_bits)
+        vec = self._encoded.get(key)
+        if vec is None:
+            vec = encode_masked(a, mask, r.values)
+            vec.flags.writeable = False
+            if len(self._encoded) >= _CACHED_GRIDS:
+                self._encoded.clear()
+            self._encoded[key] = vec
+        return vec
 
     def _take_key(self, r: _Round, key: bytes, now: float) -> list[Output]:
         if r.phase is not Phase.AWAITING_KEY:
@@ -698,7 +740,7 @@ class VehicleMachine(ParticipantMachine):
         shares: list[AnyVec]
         if a.arithmetic is Arithmetic.RING:
             ring.check_capacity(ring.FixedPoint(a.frac_bits), max_abs_value=mask_bound(a), parties=a.n_contributors)
-            shares = sharing.split(encode_masked(a, r.mask, values), k, self._draw)
+            shares = sharing.split(self._encoded_masked(r, r.mask), k, self._draw)
         else:
             masked = r.mask.apply(values)
             if self._real_rng is None:
@@ -724,6 +766,10 @@ class VehicleMachine(ParticipantMachine):
         if self._policy is not None and not self._policy.advice_allowed(speed):
             return [Refused(a.round_id, "advice_band")]
         return [Advice(a.round_id, speed, index, None if a.refines is None else a.refines.round_id)]
+
+
+_CACHED_GRIDS = 8
+"""Grids a vehicle keeps its cost vector for (see VehicleMachine)."""
 
 
 def _speeds(r: _Round) -> F64:
