@@ -7,15 +7,20 @@ zone's group mask to affine; a graph in which every member's only out-neighbour 
 a 2-point grid; a probing cost_bound; a vertex (mpccsas/vertex.py) the zone does not use; an
 edited graph. After each it listens for a while on
 ``share/*`` and ``aggregate`` and counts what the vehicles sent for that round. Last comes one
-honest announce (the control: the vehicles must take part in it, or the test proves nothing).
+honest announce (the control: the vehicles must take part in it, or the test proves nothing);
+it decides that round and sends each member its outcome with a vertex offset the announce did not
+call for, then the genuine one, and notes whose advice (the vehicles run with ``--advice-to base``)
+came after each.
 
 Prints ``READY`` when the vehicles are in, then one ``EVENT {"event": "attack", "name": ...,
-"round": ..., "shares": n, "aggregates": n}`` per announce.
+"round": ..., "shares": n, "aggregates": n}`` per announce and one ``EVENT {"event": "result",
+"round": ..., "offset_advised": [ids], "genuine_advised": [ids]}``.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import queue
@@ -31,13 +36,15 @@ from mpccsas.auth import Keyring
 from mpccsas.basestation import BaseStationMachine
 from mpccsas.errors import MpccsasError
 from mpccsas.graph import Digraph
-from mpccsas.messages import Announce, MaskMode, Seat
+from mpccsas.messages import Announce, MaskMode, Result, Seat
 from nodes.net import keys as keyfiles
-from nodes.net import lifecycle, topics, zconfig
+from nodes.net import lifecycle, reports, topics, zconfig
 from nodes.net.zone_config import load as load_zone
 from nodes.roles.topology import build_graph
 
 LISTEN_S = 1.5
+RESULT_LISTEN_S = 0.5
+"""How long each outcome of the control round is given: both within the zone's 2 s deadline."""
 
 
 Round = tuple[Announce, list[Seat]]
@@ -68,7 +75,10 @@ def main(argv: list[str] | None = None) -> int:
         held = [
             session.declare_queryable(topics.cert(z, "base"), lambda q: q.reply(q.key_expr, cert)),
             session.declare_subscriber(f"mpccsas/{z}/share/*", lambda s: inbox.put(("share", s.payload.to_bytes()))),
-            session.declare_subscriber(topics.aggregate(z), lambda s: inbox.put(("aggregate", b""))),
+            session.declare_subscriber(topics.aggregate(z), lambda s: inbox.put(("aggregate", s.payload.to_bytes()))),
+            session.declare_subscriber(
+                topics.advice(z, "*", "base"), lambda s: inbox.put(("advice", s.payload.to_bytes()))
+            ),
             session.liveliness().declare_subscriber(
                 topics.member(z), lambda s: tokens.put(topics.last_chunk(str(s.key_expr))), history=True
             ),
@@ -121,6 +131,7 @@ def main(argv: list[str] | None = None) -> int:
                     topics.seat(z, seat.node), ring.pack(seat), congestion_control=zenoh.CongestionControl.BLOCK
                 )
             counts = {"share": 0, "aggregate": 0}
+            aggregates: list[bytes] = []
             until = time.monotonic() + LISTEN_S
             while (left := until - time.monotonic()) > 0:
                 try:
@@ -129,6 +140,11 @@ def main(argv: list[str] | None = None) -> int:
                     break
                 if kind == "aggregate":
                     counts["aggregate"] += 1
+                    aggregates.append(data)
+                    if len(aggregates) == len(ids):
+                        break  # only the control gets them all: its result must beat the deadline
+                    continue
+                if kind == "advice":
                     continue
                 try:
                     _, message = codec.decode_message(data)
@@ -137,8 +153,47 @@ def main(argv: list[str] | None = None) -> int:
                 if getattr(message, "round_id", None) == a.round_id:
                     counts["share"] += 1
             _emit("attack", name=name, round=a.round_id, shares=counts["share"], aggregates=counts["aggregate"])
+        # The control round decided, then its outcome sent twice on every member's seat key, MAC'd
+        # for it: first with a vertex offset its announce did not call for (mpccsas/vertex.py: it
+        # would move the advice half a step), then as decided. Only the second may be adopted.
+        result = _decide(machine, ring, aggregates)
+        advised = {}
+        for label, outcome in (("offset", dataclasses.replace(result, offset=0.25)), ("genuine", result)):
+            for vid in ids:
+                session.put(topics.seat(z, vid), ring.pack_for(outcome, vid),
+                            congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
+            advised[label] = _advice_for(inbox, ring, result.round_id, RESULT_LISTEN_S)
+        _emit("result", round=result.round_id, offset_advised=advised["offset"], genuine_advised=advised["genuine"])
         del held
     return 0
+
+
+def _decide(machine: BaseStationMachine, ring: Keyring, aggregates: list[bytes]) -> Result:
+    """The current round's result from the aggregates it got (the control's: every member's)."""
+    for data in aggregates:
+        with contextlib.suppress(MpccsasError):  # a repeat, or one of an earlier round
+            sender, message = ring.unpack(data)
+            for out in machine.handle(message, time.monotonic(), sender):
+                if isinstance(out, Result):
+                    return out
+    raise SystemExit("the control round did not decide: its aggregates were not all in")
+
+
+def _advice_for(inbox: queue.SimpleQueue[tuple[str, bytes]], ring: Keyring, round_id: int, wait: float) -> list[str]:
+    """The members whose advice for ``round_id`` (sealed to us, the base id) came within ``wait`` s."""
+    who: set[str] = set()
+    until = time.monotonic() + wait
+    while (left := until - time.monotonic()) > 0:
+        try:
+            kind, data = inbox.get(timeout=left)
+        except queue.Empty:
+            break
+        if kind == "advice":
+            with contextlib.suppress(MpccsasError):
+                sender, body = reports.open_advice(ring, data)
+                if body["r"] == round_id:
+                    who.add(sender)
+    return sorted(who)
 
 
 def _directory(keys: keyfiles.NodeKeys, folder: Path, ids: list[str]) -> Any:

@@ -54,7 +54,7 @@ def test_every_cheating_announce_leaves_the_vehicles_silent(procs: ProcSet, rout
     for vid, model in zone.vehicle_ids():
         argv = python_argv("nodes.cli", "vehicle", "--key", str(keys / f"{vid}.key"), "--model", model,
                            "--zone", zone.zone, "--config", str(config), "--connect", router.endpoint,
-                           "--log-level", "WARNING")  # fmt: skip
+                           "--log-level", "WARNING", "--advice-to", "base")  # fmt: skip
         vehicles[vid] = procs.spawn(argv, vid)
     for proc in vehicles.values():
         proc.wait_ready(60.0)
@@ -69,10 +69,15 @@ def test_every_cheating_announce_leaves_the_vehicles_silent(procs: ProcSet, rout
         assert results[name]["shares"] == 0 and results[name]["aggregates"] == 0, results[name]
     control = results["honest control"]
     assert control["shares"] >= len(vehicles) and control["aggregates"] >= len(vehicles), control
+    # The control's outcome with a vertex offset its announce did not call for moves no advice;
+    # the genuine outcome right after it is adopted by every member.
+    (outcome,) = _events(rogue.stdout_lines(), "result")
+    assert outcome["offset_advised"] == [] and outcome["genuine_advised"] == sorted(vehicles), outcome
     refusals: dict[str, int] = {}
     for vid, proc in vehicles.items():
         assert proc.stop() == 0, (vid, proc.stderr_tail())
         (stats,) = _events(proc.stdout_lines(), "stats")
+        assert stats["rejected"].get("protocol", 0) >= 1, (vid, stats)  # type: ignore[union-attr]  # the offset
         for reason, n in stats["rejected"].items():  # type: ignore[union-attr]
             if reason.startswith("policy_"):
                 refusals[reason] = refusals.get(reason, 0) + n
