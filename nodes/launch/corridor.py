@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,11 +28,20 @@ from typing import Any
 
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-from mpccsas.errors import ConfigError, MpccsasError
+from mpccsas.errors import ConfigError
 from nodes.launch.corridor_report import build_corridor_report, draw_corridor_plots, handover_events
-from nodes.launch.demo import BRIDGE_ID, _run_child, finish, prepare
+from nodes.launch.demo import (
+    BRIDGE_ID,
+    bridge_done,
+    finish,
+    fmt,
+    prepare,
+    print_compare_and_files,
+    run_baseline,
+    start_bridge,
+)
 from nodes.launch.fleet import OBSERVER_ID, Fleet
-from nodes.launch.procs import Proc, embedded_router, spawn
+from nodes.launch.procs import Proc, embedded_router
 from nodes.net import lifecycle, topics, zconfig
 from nodes.net.output import console
 from nodes.net.runtime import Item, NodeRuntime
@@ -136,9 +144,7 @@ def run(args: argparse.Namespace, cfg: HighwayConfig, log: logging.Logger) -> in
     lifecycle.install_signal_handlers()
     try:
         with contextlib.ExitStack() as stack:  # unwinds last-started first: bridge, fleet, routers
-            with console.status(f"baseline: {args.duration:.0f} s of traffic with no advice"):
-                _run_child(["bridge", *common, "--no-advice", "--out", str(out / "baseline.json")],
-                           "bridge-baseline", logs, 600)  # fmt: skip
+            run_baseline(args, common, logs)
             links: list[ZoneLink] = []
             with console.status(f"starting {len(zones)} meshed routers"):
                 for zone in zones:
@@ -164,21 +170,12 @@ def run(args: argparse.Namespace, cfg: HighwayConfig, log: logging.Logger) -> in
                 link.rt.subscribe(topics.positions(link.id), "positions")
                 link.rt.ensure_keys(station_ids(link.id))
             launcher = CorridorLauncher(fleet, models, links)
-            bridge_argv = ["bridge", *common, "--key", str(bridge_key), "--connect", links[0].endpoint,
-                           "--out", str(out / "advised.json"), "--log-level", args.log_level]  # fmt: skip
-            if args.realtime:
-                bridge_argv.append("--realtime")
-            bridge = spawn([sys.executable, "-m", "nodes.cli", *bridge_argv], BRIDGE_ID,
-                           stderr_path=logs / "bridge.log")  # fmt: skip
-            stack.callback(bridge.stop)
-            bridge.wait_ready(60)
+            bridge = start_bridge(stack, args, common, bridge_key, links[0].endpoint, logs)
             for link in links:
                 assert link.rt is not None
                 link.rt.ensure_keys([BRIDGE_ID])
             _drive(launcher, bridge, steps)
-            code = bridge.wait(30)
-            if code != 0:
-                raise MpccsasError(f"bridge failed ({code}); see {logs / 'bridge.log'}:\n{bridge.stderr_tail(15)}")
+            bridge_done(bridge, logs)
             views: dict[str, dict[int, RoundView]] = {
                 link.id: dict(link.observer.rounds) for link in links if link.observer is not None
             }
@@ -233,16 +230,12 @@ def _handle(launcher: CorridorLauncher, link: ZoneLink, item: Item) -> None:
         link.observer.handle(item)
 
 
-def _fmt(value: float | None, spec: str) -> str:
-    return "n/a" if value is None else format(value, spec)
-
-
 def _print_summary(report: dict[str, Any], out: Path, plots: list[Path]) -> None:
     co2, tt, lat = report["co2"], report["travel_time"], report["latency_ms"]
     console.print(
-        f"[bold]CO2[/bold] {_fmt(co2['baseline_g_per_km'], '.1f')} -> {_fmt(co2['advised_g_per_km'], '.1f')} g/km "
-        f"({_fmt(co2['saving_pct'], '.1f')}% saved) over the corridor; mean travel time of completed trips "
-        f"{_fmt(tt['baseline_s'], '.0f')} -> {_fmt(tt['advised_s'], '.0f')} s"
+        f"[bold]CO2[/bold] {fmt(co2['baseline_g_per_km'], '.1f')} -> {fmt(co2['advised_g_per_km'], '.1f')} g/km "
+        f"({fmt(co2['saving_pct'], '.1f')}% saved) over the corridor; mean travel time of completed trips "
+        f"{fmt(tt['baseline_s'], '.0f')} -> {fmt(tt['advised_s'], '.0f')} s"
     )
     console.print(
         f"rounds {report['rounds']['completed']} ok / {report['rounds']['aborted']} aborted in "
@@ -255,14 +248,7 @@ def _print_summary(report: dict[str, Any], out: Path, plots: list[Path]) -> None
         console.print(
             f"  zone {z['id']:<8} {z['start_m']:>6.0f}-{z['end_m']:<6.0f} m: rounds {z['rounds']['completed']} ok / "
             f"{z['rounds']['aborted']} aborted, members max {z['members_max']}, latency p50 {zl['p50']:.1f} ms "
-            f"p99 {zl['p99']:.1f} ms, CO2 {_fmt(zc['baseline_g_per_km'], '.1f')} -> "
-            f"{_fmt(zc['advised_g_per_km'], '.1f')} g/km ({_fmt(zc['saving_pct'], '.1f')}% saved)"
+            f"p99 {zl['p99']:.1f} ms, CO2 {fmt(zc['baseline_g_per_km'], '.1f')} -> "
+            f"{fmt(zc['advised_g_per_km'], '.1f')} g/km ({fmt(zc['saving_pct'], '.1f')}% saved)"
         )
-    for row in report.get("compare", []):
-        saving, cost = row["co2_saving_pct"], row["travel_time_cost_pct"]
-        console.print(
-            f"  {row['name']:<46} CO2 {_fmt(row['co2_g_per_km'], '.1f')} g/km ({_fmt(saving, '+.1f')}% saved), "
-            f"travel time {_fmt(row['travel_time_s'], '.0f')} s ({_fmt(cost, '+.1f')}%), "
-            f"{_fmt(row['throughput_veh_per_h'], '.0f')} trips/h"
-        )
-    console.print(f"wrote {out / 'report.json'} and {len(plots)} plots in {report['wall_s']:.0f} s")
+    print_compare_and_files(report, out, plots)

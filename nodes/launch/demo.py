@@ -178,9 +178,7 @@ def run(args: argparse.Namespace) -> int:
     lifecycle.install_signal_handlers()
     try:
         with contextlib.ExitStack() as stack:  # unwinds last-started first: bridge, fleet, router
-            with console.status(f"baseline: {args.duration:.0f} s of traffic with no advice"):
-                baseline_argv = ["bridge", *common, "--no-advice", "--out", str(out / "baseline.json")]
-                _run_child(baseline_argv, "bridge-baseline", logs, 600)
+            run_baseline(args, common, logs)
             endpoint, _router = stack.enter_context(embedded_router(logs))
             fleet = Fleet(zone, args.config, [endpoint], out, zone.period_s, args.log_level,
                           advice_to=(BRIDGE_ID, OBSERVER_ID), start_method=args.start)  # fmt: skip
@@ -195,19 +193,10 @@ def run(args: argparse.Namespace) -> int:
             observer = Observer(rt, BASE_ID)
             launcher = Launcher(fleet, models, rt)
             rt.ensure_keys([BASE_ID, DUMMY_ID])
-            bridge_argv = ["bridge", *common, "--key", str(bridge_key), "--connect", endpoint,
-                           "--out", str(out / "advised.json"), "--log-level", args.log_level]  # fmt: skip
-            if args.realtime:
-                bridge_argv.append("--realtime")
-            bridge = spawn([sys.executable, "-m", "nodes.cli", *bridge_argv], BRIDGE_ID,
-                           stderr_path=logs / "bridge.log")  # fmt: skip
-            stack.callback(bridge.stop)
-            bridge.wait_ready(60)
+            bridge = start_bridge(stack, args, common, bridge_key, endpoint, logs)
             rt.ensure_keys([BRIDGE_ID])
             _drive(rt, observer, launcher, bridge, steps)
-            code = bridge.wait(30)
-            if code != 0:
-                raise MpccsasError(f"bridge failed ({code}); see {logs / 'bridge.log'}:\n{bridge.stderr_tail(15)}")
+            bridge_done(bridge, logs)
             views = dict(observer.rounds)
             car_type = dict(launcher.car_type)
     except lifecycle.Terminated:
@@ -222,6 +211,31 @@ def run(args: argparse.Namespace) -> int:
         )  # fmt: skip
 
     return finish(args, common, fleet, build, draw_plots, _print_summary)
+
+
+def run_baseline(args: argparse.Namespace, common: list[str], logs: Path) -> None:
+    """The traffic with no advice (``OUT/baseline.json``), before any node starts."""
+    with console.status(f"baseline: {args.duration:.0f} s of traffic with no advice"):
+        _run_child(["bridge", *common, "--no-advice", "--out", str(args.out / "baseline.json")],
+                   "bridge-baseline", logs, 600)  # fmt: skip
+
+
+def start_bridge(stack: contextlib.ExitStack, args: argparse.Namespace, common: list[str], key: Path,
+                 endpoint: str, logs: Path) -> Proc:  # fmt: skip
+    """The closed loop's SUMO bridge (``OUT/advised.json``), READY, stopped when ``stack`` unwinds."""
+    argv = ["bridge", *common, "--key", str(key), "--connect", endpoint, "--out", str(args.out / "advised.json"),
+            "--log-level", args.log_level, *(["--realtime"] if args.realtime else [])]  # fmt: skip
+    bridge = spawn([sys.executable, "-m", "nodes.cli", *argv], BRIDGE_ID, stderr_path=logs / "bridge.log")
+    stack.callback(bridge.stop)
+    bridge.wait_ready(60)
+    return bridge
+
+
+def bridge_done(bridge: Proc, logs: Path) -> None:
+    """Wait for the bridge to end its run; MpccsasError with its log's tail if it failed."""
+    code = bridge.wait(30)
+    if code != 0:
+        raise MpccsasError(f"bridge failed ({code}); see {logs / 'bridge.log'}:\n{bridge.stderr_tail(15)}")
 
 
 Build = Callable[[dict[str, Any], dict[str, Any]], dict[str, Any]]
@@ -289,16 +303,16 @@ def _drive(rt: NodeRuntime, observer: Observer, launcher: Launcher, bridge: Proc
                 observer.handle(item)
 
 
-def _fmt(value: float | None, spec: str) -> str:
+def fmt(value: float | None, spec: str) -> str:
     return "n/a" if value is None else format(value, spec)
 
 
 def _print_summary(report: dict[str, Any], out: Path, plots: list[Path]) -> None:
     co2, tt, lat, acc = report["co2"], report["travel_time"], report["latency_ms"], report["accuracy"]
     console.print(
-        f"[bold]CO2[/bold] {_fmt(co2['baseline_g_per_km'], '.1f')} -> {_fmt(co2['advised_g_per_km'], '.1f')} g/km "
-        f"({_fmt(co2['saving_pct'], '.1f')}% saved); mean travel time of completed trips "
-        f"{_fmt(tt['baseline_s'], '.0f')} -> {_fmt(tt['advised_s'], '.0f')} s"
+        f"[bold]CO2[/bold] {fmt(co2['baseline_g_per_km'], '.1f')} -> {fmt(co2['advised_g_per_km'], '.1f')} g/km "
+        f"({fmt(co2['saving_pct'], '.1f')}% saved); mean travel time of completed trips "
+        f"{fmt(tt['baseline_s'], '.0f')} -> {fmt(tt['advised_s'], '.0f')} s"
     )
     console.print(
         f"rounds {report['rounds']['completed']} ok / {report['rounds']['aborted']} aborted, "
@@ -310,11 +324,16 @@ def _print_summary(report: dict[str, Any], out: Path, plots: list[Path]) -> None
     lost = sum(n for k, n in v2v.items() if k.startswith("v2v_lost_"))
     console.print(f"radio: {lost} V2V frames lost (configs' v2v.per), {v2v.get('nacks_sent', 0)} nacks, "
                   f"{v2v.get('resent', 0)} resent")  # fmt: skip
+    print_compare_and_files(report, out, plots)
+
+
+def print_compare_and_files(report: dict[str, Any], out: Path, plots: list[Path]) -> None:
+    """The summary's last lines, one zone or a corridor: the comparison runs and what was written."""
     for row in report.get("compare", []):
         saving, cost = row["co2_saving_pct"], row["travel_time_cost_pct"]
         console.print(
-            f"  {row['name']:<46} CO2 {_fmt(row['co2_g_per_km'], '.1f')} g/km ({_fmt(saving, '+.1f')}% saved), "
-            f"travel time {_fmt(row['travel_time_s'], '.0f')} s ({_fmt(cost, '+.1f')}%), "
-            f"{_fmt(row['throughput_veh_per_h'], '.0f')} trips/h"
+            f"  {row['name']:<46} CO2 {fmt(row['co2_g_per_km'], '.1f')} g/km ({fmt(saving, '+.1f')}% saved), "
+            f"travel time {fmt(row['travel_time_s'], '.0f')} s ({fmt(cost, '+.1f')}%), "
+            f"{fmt(row['throughput_veh_per_h'], '.0f')} trips/h"
         )
     console.print(f"wrote {out / 'report.json'} and {len(plots)} plots in {report['wall_s']:.0f} s")
