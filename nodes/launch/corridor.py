@@ -96,12 +96,8 @@ class CorridorLauncher:
 
     def on_positions(self, link: ZoneLink, item: Item) -> None:
         assert link.rt is not None
-        decoded = link.rt.decode_report(item, "positions")
-        if decoded is None:
-            return
-        sender, body = decoded
-        if link.rt.roles.get(sender) != "bridge":
-            link.rt.count("role", f"positions from {sender}")
+        body = link.rt.decode_bridge_report(item, "positions")
+        if body is None:
             return
         epoch = body["epoch"]
         if epoch <= self.epoch:

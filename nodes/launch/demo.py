@@ -135,12 +135,8 @@ class Launcher:
         rt.subscribe(topics.positions(rt.zone), "positions")
 
     def on_positions(self, item: Item) -> None:
-        decoded = self.rt.decode_report(item, "positions")
-        if decoded is None:
-            return
-        sender, body = decoded
-        if self.rt.roles.get(sender) != "bridge":
-            self.rt.count("role", f"positions from {sender}")
+        body = self.rt.decode_bridge_report(item, "positions")
+        if body is None:
             return
         if body["epoch"] <= self.epoch:
             return

@@ -353,6 +353,20 @@ class NodeRuntime:
             item, kind, reports.claimed_sender, lambda data: reports.unpack(data, kind, bound, self.directory)
         )
 
+    def decode_bridge_report(self, item: Item, kind: str, zone: str | None = None) -> dict[str, Any] | None:
+        """The body of a signed report of ``kind`` from a certified SUMO bridge (role ``bridge``:
+        positions, radio graphs), verified as :meth:`decode_report` does; None once counted
+        (a bad frame as there, a report signed by a node of another role as ``role``)."""
+        decoded = self.decode_report(item, kind, zone)
+        if decoded is None:
+            return None
+        sender, body = decoded
+        role = self.roles.get(sender)
+        if role != "bridge":
+            self.count("role", f"{kind} from {sender}, a {role} node")
+            return None
+        return body
+
     def decode_advice(self, item: Item) -> tuple[str, dict[str, Any]] | None:
         """Open an advice frame sealed to us (nodes/net/reports.py) like :meth:`decode`."""
         me = self.keys.identity.node_id

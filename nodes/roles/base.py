@@ -198,12 +198,8 @@ class BaseNode:
 
     def _on_graph(self, item: Item) -> None:
         """A V2V graph snapshot, signed by the zone's SUMO bridge (role ``bridge``)."""
-        decoded = self.rt.decode_report(item, "graph")
-        if decoded is None:
-            return
-        sender, body = decoded
-        if self.rt.roles.get(sender) != "bridge":
-            self.rt.count("role", f"graph from {sender}, a {self.rt.roles.get(sender)} node")
+        body = self.rt.decode_bridge_report(item, "graph")
+        if body is None:
             return
         epoch = body["epoch"]
         if epoch <= self.bridge_epoch and self.bridge_graph is not None:

@@ -221,22 +221,14 @@ class ParticipantNode:
         if zone not in self.placement.zones:
             self.rt.count("handover_zone", f"positions on {item.key}, not one of our routes")
             return
-        decoded = self.rt.decode_report(item, "positions", zone)
-        if decoded is None:
-            return
-        sender, body = decoded
-        if self.rt.roles.get(sender) != "bridge":
-            self.rt.count("role", f"positions from {sender}, a {self.rt.roles.get(sender)} node")
+        body = self.rt.decode_bridge_report(item, "positions", zone)
+        if body is None:
             return
         self.move_to = self.placement.observe(zone, body["epoch"], body["participants"])
 
     def _on_graph(self, item: Item) -> None:
-        decoded = self.rt.decode_report(item, "graph")
-        if decoded is None or self.radio is None:
-            return
-        sender, body = decoded
-        if self.rt.roles.get(sender) != "bridge":
-            self.rt.count("role", f"graph from {sender}, a {self.rt.roles.get(sender)} node")
+        body = self.rt.decode_bridge_report(item, "graph")
+        if body is None or self.radio is None:
             return
         self.radio.add(body["epoch"], body["out"])
         per = body.get("per", {})
