@@ -28,7 +28,7 @@ from mpccsas.experiments import PAPER_TYPES
 from nodes.bench import cpu as bench_cpu
 from nodes.bench import fanout as bench_fanout
 from nodes.bench.fanout import BenchError
-from nodes.launch.fleet import BASE_ID, DUMMY_ID, Fleet, RoundsTimeout, record_finished
+from nodes.launch.fleet import BASE_ID, DUMMY_ID, Fleet, RoundsTimeout, matches_oracle, record_finished
 from nodes.launch.procs import ProcError
 from nodes.net import zconfig
 from nodes.net.lifecycle import open_session
@@ -38,7 +38,6 @@ from nodes.roles.observer import Observer, RoundView
 
 ROUND_TIMEOUT_S = 5.0
 """The zone's round deadline: generous, a round that needs it is an outlier anyway."""
-SPEED_TOLERANCE_KMH = 1e-6
 ROUTER = "router"
 
 _log = logging.getLogger("mpccsas.nodes.bench")
@@ -183,7 +182,7 @@ def measure_rounds(
         "express": express,
         "rounds": len(ok),
         "aborted_rounds": sum(1 for r in records if r["status"] != "ok"),
-        "wrong_rounds": sum(1 for r in ok if not _agrees(r)),
+        "wrong_rounds": sum(1 for r in ok if not matches_oracle(r)),
         "overlapped_rounds": _overlapped(views, [r["round"] for r in ok]),
         **stats_ms([r["latency_ms"] for r in ok]),
         "decide": stats_ms(decide),
@@ -233,12 +232,6 @@ def _collect_measured(
     used = bench_cpu.per_round_us(before, bench_cpu.snapshot(pids), ok - ok_before)
     last = sorted(r for r, rec in done.items() if rec["status"] == "ok")[warmup + rounds - 1]
     return [done[r] for r in sorted(done) if r <= last], used
-
-
-def _agrees(record: dict[str, Any]) -> bool:
-    advised, oracle = record["advised_speed_kmh"], record["oracle_speed_kmh"]
-    tolerance = max(SPEED_TOLERANCE_KMH, record.get("oracle_tolerance_kmh", 0.0))
-    return advised is not None and oracle is not None and abs(advised - oracle) <= tolerance
 
 
 def _overlapped(views: dict[int, RoundView], round_ids: Sequence[int]) -> int:

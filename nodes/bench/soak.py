@@ -20,7 +20,7 @@ from typing import Any
 
 from nodes.bench.fanout import BenchError
 from nodes.bench.fleet import stats_ms
-from nodes.launch.fleet import BASE_ID, Fleet, RoundsTimeout, collect
+from nodes.launch.fleet import BASE_ID, Fleet, RoundsTimeout, collect, matches_oracle
 from nodes.net import zconfig
 from nodes.net.lifecycle import open_session
 from nodes.net.runtime import NodeRuntime
@@ -64,12 +64,6 @@ class Killer(threading.Thread):
         self._done.set()
         if self.is_alive():
             self.join(timeout=5.0)
-
-
-def _wrong(record: dict[str, Any]) -> bool:
-    advised, oracle = record["advised_speed_kmh"], record["oracle_speed_kmh"]
-    tolerance = max(1e-6, record.get("oracle_tolerance_kmh", 0.0))
-    return advised is None or oracle is None or abs(advised - oracle) > tolerance
 
 
 def soak(
@@ -136,7 +130,7 @@ def soak(
     return {
         "config": str(config), "vehicles": len(vehicles), "period_s": period, "kill_every_s": kill_every_s,
         "rounds": len(records), "ok": len(ok), "aborted": len(records) - len(ok),
-        "wrong": sum(1 for r in ok if _wrong(r)), "kills": len(killer.kills),
+        "wrong": sum(1 for r in ok if not matches_oracle(r)), "kills": len(killer.kills),
         "restarts": sum(fleet.restarts.values()), "memory_at": memory_at,
         "rss_kib": memory, "rss_growth_pct": growth, "rss_series": series,
         "latency": stats_ms([r["latency_ms"] for r in ok]),
