@@ -13,15 +13,16 @@ vectors except for their total, the masked aggregate.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
-from . import codec, ring, roster, vertex
-from .errors import ConfigError, LocalProtocolError, RemoteProtocolError
-from .events import Accepted, Decided, Output, Phase, RoundFailed
+from . import codec, notice, ring, roster, vertex
+from .binding import Binding
+from .errors import AuthError, CodecError, ConfigError, LocalProtocolError, RemoteProtocolError
+from .events import Accepted, Decided, Output, Phase, RoundFailed, Sealer
 from .graph import Digraph
 from .grid import SpeedGrid
 from .messages import (
@@ -32,6 +33,7 @@ from .messages import (
     Arithmetic,
     MaskMode,
     Message,
+    Nack,
     Place,
     Refinement,
     Result,
@@ -103,7 +105,8 @@ class RoundPlan:
 def seats(plan_members: tuple[str, ...], out: dict[str, tuple[str, ...]], dummy: str | None,
           round_id: int, leader_places: bool) -> tuple[bytes, list[Seat]]:  # fmt: skip
     """The roster root and every contributor's seat (its neighbours, the Merkle path proving
-    them, the places of its out-neighbours and of the leader; the member list for the leader)."""
+    them, the places of its out- and in-neighbours and of the leader; the member list for the
+    leader)."""
     contributors = (*plan_members, dummy) if dummy is not None else plan_members
     ins: dict[str, list[str]] = {c: [] for c in contributors}
     for v in contributors:
@@ -120,9 +123,10 @@ def seats(plan_members: tuple[str, ...], out: dict[str, tuple[str, ...]], dummy:
     lead = plan_members[0]
     out_seats = []
     for c in contributors:
-        places = [place(t) for t in out.get(c, ())]
+        named = dict.fromkeys((*out.get(c, ()), *ins[c]))
         if leader_places and c != lead:
-            places.append(place(lead))
+            named[lead] = None
+        places = [place(t) for t in named]
         out_seats.append(Seat(round_id, c, index[c], tuple(out.get(c, ())), tuple(ins[c]), paths[c], tuple(places),
                               plan_members if c == lead and leader_places else ()))  # fmt: skip
     return tree.root, out_seats
@@ -141,6 +145,10 @@ class _Collect:
     """The result's wire positions, once decided (a refinement's announce repeats them)."""
     offset: float | None = None
     """The result's vertex offset, in a vertex round (a refinement's announce repeats it)."""
+    waits: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    """Contributor -> whom it told us it still waits for (mpccsas/notice.py)."""
+    sat_out: set[str] = field(default_factory=set)
+    """Contributors whose policy refused the round (they told us; never blamed)."""
     member_gone: bool = False
     """A member left after the round was decided: it is not refined (the refinement would
     need every member of this round and no one else)."""
@@ -153,8 +161,13 @@ class _Collect:
 class BaseStationMachine:
     """One zone's base station. Round ids increase strictly; the first is ``first_round``."""
 
-    def __init__(self, base_id: str, params: RoundParams, *, dummy_id: str | None = None, first_round: int = 1) -> None:
+    def __init__(
+        self, base_id: str, params: RoundParams, *, dummy_id: str | None = None, first_round: int = 1,
+        sealer: Sealer | None = None,
+    ) -> None:  # fmt: skip
         self.base_id = base_id
+        self.sealer = sealer
+        """Opens the members' notices (sealed nacks to us); None: notices are refused."""
         self.params = params
         self.dummy_id = dummy_id
         self._next_round = first_round
@@ -285,6 +298,8 @@ class BaseStationMachine:
         def error(reason: str) -> RemoteProtocolError:
             return RemoteProtocolError(reason, round_id=rid, sender=who, phase=self.phase.value)
 
+        if isinstance(message, Nack):
+            return self._on_notice(message, r, error)
         if not isinstance(message, Aggregate):
             raise error(f"the base station does not accept {kind_of(message).value}")
         if r is None or message.round_id != r.announce.round_id:
@@ -311,6 +326,32 @@ class BaseStationMachine:
             return accepted
         return [*accepted, *self._decide(r)]
 
+    def _on_notice(self, n: Nack, r: _Collect | None, error: Callable[[str], RemoteProtocolError]) -> list[Output]:
+        """A member's notice: it sits the round out (the round cannot complete: abort it now, so
+        it is re-run without that member), or whom it still waits for (kept for the blame)."""
+        if self.sealer is None or n.recipient != self.base_id:
+            raise error("nack not for this base station")
+        if r is None or n.round_id != r.announce.round_id or n.sender not in r.plan.contributors:
+            raise error("notice from a node that is not a contributor this round")
+        bound = Binding("nack", self.sealer.zone, n.round_id, n.sender, self.base_id, r.digest)
+        try:
+            got = notice.decode(self.sealer.unseal(bound, n.sealed))
+        except (AuthError, CodecError) as exc:
+            raise error(f"notice rejected: {exc}") from exc
+        if got.sits_out:
+            r.sat_out.add(n.sender)
+            if r.phase is Phase.COLLECTING:
+                return self._abort(f"sat out: {n.sender}")
+            return []
+        if any(v not in r.plan.members or v == n.sender for v in got.waits_for):
+            raise error("notice names a node that is not a member this round")
+        r.waits.setdefault(n.sender, got.waits_for)
+        return []
+
+    def sat_out(self) -> tuple[str, ...]:
+        """Who told us they sit the current (or last) round out."""
+        return () if self._round is None else tuple(sorted(self._round.sat_out))
+
     def member_left(self, member: str, now: float) -> list[Output]:
         """A member vanished: the current round cannot complete correctly, so abort it (and a
         decided round it was in is not refined)."""
@@ -334,35 +375,33 @@ class BaseStationMachine:
         return (self.phase, self._next_round, () if r is None else tuple(sorted(r.sums)))
 
     def suspects(self) -> tuple[str, ...]:
-        """Who may have stalled the current round, from whose aggregates are missing.
+        """Who stalled the current round, from whose aggregates are missing and what their
+        senders told us (mpccsas/notice.py); never more names than missing aggregates.
 
-        The base station sees only aggregates, so it names every member that could explain the
-        gaps alone (no receipts are exchanged):
-
-        - several aggregates missing: a member that is an in-neighbour of each of them (one that
-          withheld its shares from all its out-neighbours); if none is, the missing members;
-        - one missing (from y): y kept it back, or an in-neighbour kept y's share back. With a
-          single in-neighbour both are named (they cannot be told apart); with several, y is,
-          since one of them withholding from y alone looks the same (stated in README).
-
-        The dummy is never named (it is the base station's own service)."""
+        A missing contributor that told us whom it still waits for is not at fault: the blame
+        follows its notice to those peers, and on through any of them that is missing and
+        waiting too, to the first that is not (it withheld, or said nothing); where notices
+        only lead round in a circle (a leader that split the key: its two camps each wait on
+        the other), to whom the member's own notice names. One that said nothing is named
+        itself (it kept its aggregate back, or lost it on the way). Of these, the ones most
+        missing aggregates lead to are named. One that sat the round out by policy, and the
+        dummy (the base station's own service), are never named."""
         r = self._round
         if r is None:
             return ()
-        a = r.plan
-        members = set(a.members)
-        missing = [c for c in a.contributors if c not in r.sums]
-        if not missing:
+        plan = r.plan
+        missing = [c for c in plan.contributors if c not in r.sums and c not in r.sat_out]
+        waiting = {y: r.waits[y] for y in missing if y in r.waits}
+        votes: dict[str, int] = {}
+        for y in missing:
+            for v in _roots(y, waiting):
+                votes[v] = votes.get(v, 0) + 1
+        for v in {plan.dummy or "", *r.sat_out}:
+            votes.pop(v, None)
+        if not votes:
             return ()
-        if len(missing) == 1:
-            ins = [v for v in a.in_of(missing[0]) if v in members]
-            named = {missing[0], *ins} if len(ins) == 1 else {missing[0]}
-        else:
-            common = members - set(missing)
-            for y in missing:
-                common &= set(a.in_of(y))
-            named = common or set(missing)
-        return tuple(sorted(v for v in named if v != a.dummy))
+        top = max(votes.values())
+        return tuple(sorted(v for v, n in votes.items() if n == top)[: len(missing)])
 
     def missing(self) -> tuple[str, ...]:
         r = self._round
@@ -408,3 +447,22 @@ class BaseStationMachine:
         if r.announce.arithmetic is Arithmetic.RING:
             return ring.FixedPoint(r.announce.frac_bits).decode(total.view(np.uint64))
         return np.asarray(total, dtype=np.float64)
+
+
+def _roots(member: str, waiting: dict[str, tuple[str, ...]]) -> set[str]:
+    """Where the blame for ``member``'s missing aggregate ends: follow whom each waiting member
+    said it waits for, through members that are waiting too, to those that are not (see
+    BaseStationMachine.suspects); ``member`` itself if it said nothing."""
+    roots: set[str] = set()
+    seen: set[str] = set()
+    stack = [member]
+    while stack:
+        v = stack.pop()
+        if v in seen:
+            continue
+        seen.add(v)
+        if v in waiting:
+            stack.extend(waiting[v])
+        else:
+            roots.add(v)
+    return roots or set(waiting[member])

@@ -69,6 +69,8 @@ class FakeLink:
         if not 0.0 <= loss < 1.0 or (loss and loss_rng is None):
             raise ValueError("loss must be in [0, 1) and a loss needs a loss_rng")
         self.base = base
+        if base.sealer is None:  # the base station's own key opens its members' notices
+            base.sealer = keyrings[base.base_id]
         self.keyrings = keyrings
         self.participants = participants
         self._shuffle = shuffle

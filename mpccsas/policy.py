@@ -24,8 +24,11 @@ from .refine import Refine
 
 DEFAULT_MASKS = frozenset({MaskMode.GROUP, MaskMode.GROUP_PERMUTED})
 GraphCheck = Callable[[Announce, Seat], str | None]
-"""Confirms a member's out-neighbours (its seat) from a source the base station does not
-control; returns a reason to refuse, or None."""
+"""Confirms a member's out- and in-neighbours (its seat) from a source the base station does
+not control; returns a reason to refuse, or None."""
+RoleOf = Callable[[str], str | None]
+"""The role an id's CA-signed certificate gives it (``vehicle``, ``dummy``, ``base``, ...), or
+None if no certificate of it is known: the shell's key directory, not the base's word."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -37,6 +40,8 @@ class Policy:
     masks: frozenset[MaskMode] = DEFAULT_MASKS
     min_members: int = 3
     min_out: int = 1
+    min_in: int = 1
+    """In-neighbours that are vehicles: shares from others in our aggregate (at least 1)."""
     advice_kmh: tuple[float, float] = (0.0, math.inf)
     zone: str | None = None
     grid: SpeedGrid | None = None
@@ -44,6 +49,9 @@ class Policy:
     arithmetic: Arithmetic | None = None
     mapping: tuple[float, float] | None = None
     graph_check: GraphCheck | None = field(default=None, compare=False)
+    role_of: RoleOf | None = field(default=None, compare=False)
+    """Every id a seat names must be a certified ``vehicle`` (the declared dummy a ``dummy``);
+    None: not checked (no certificates, as in the core's own tests)."""
     refine: Refine | None = None
     """The zone's ``[round] refine``: a refinement round must repeat its m and span (None, with a
     zone grid given: refinement rounds are refused)."""
@@ -54,8 +62,8 @@ class Policy:
     def __post_init__(self) -> None:
         if not self.masks:
             raise ConfigError("policy.masks: allow at least one mask mode")
-        if self.min_members < 1 or self.min_out < 0:
-            raise ConfigError("policy: min_members must be >= 1 and min_out >= 0")
+        if self.min_members < 1 or self.min_out < 0 or self.min_in < 1:
+            raise ConfigError("policy: min_members must be >= 1, min_out >= 0 and min_in >= 1")
         lo, hi = self.advice_kmh
         if not lo < hi:
             raise ConfigError(f"policy.advice_kmh: need lo < hi, got {self.advice_kmh}")
@@ -88,12 +96,29 @@ class Policy:
             return "mapping"
         if a.n_members < self.min_members:
             return "members"
+        if self.role_of is not None and self._stranger(a, seat):
+            return "identity"
         real = [t for t in seat.out if t != a.dummy]
         if len(real) < self.min_out:
             return "out_neighbours"
+        if len([t for t in seat.ins if t != a.dummy]) < self.min_in:
+            return "in_neighbours"
         if self.graph_check is not None:
             return self.graph_check(a, seat)
         return None
+
+    def _stranger(self, a: Announce, seat: Seat) -> bool:
+        """Whether the seat names anyone who is not a certified vehicle: the base, an observer,
+        an undeclared dummy or an id nobody certified (the declared dummy only as a sink)."""
+        assert self.role_of is not None
+        named = {*seat.out, *seat.ins, *seat.members, *(p.node for p in seat.places)}
+        if a.mask is not MaskMode.AFFINE:
+            named.add(a.leader)
+        if a.dummy is not None and a.dummy in named:
+            named.discard(a.dummy)
+            if self.role_of(a.dummy) != "dummy":
+                return True
+        return any(self.role_of(v) != "vehicle" for v in named)
 
     def advice_allowed(self, speed_kmh: float) -> bool:
         lo, hi = self.advice_kmh

@@ -22,6 +22,7 @@ versions of a share.
 from __future__ import annotations
 
 import functools
+import itertools
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -31,7 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import codec, masks, refine, ring, roster, sharing, vertex
-from .binding import NO_DIGEST, Binding
+from .binding import NO_DIGEST, Binding, digest
 from .errors import AuthError, CodecError, LocalProtocolError, MpccsasError, RemoteProtocolError
 from .events import Accepted, Advice, Clipped, Output, Phase, Refused, Rejected, RoundFailed, Sealer
 from .grid import SpeedGrid
@@ -52,6 +53,7 @@ from .messages import (
     Vector,
     kind_of,
 )
+from .notice import Notice
 from .policy import Policy
 
 F64 = NDArray[np.float64]
@@ -71,6 +73,10 @@ genuine one's slot: every candidate is checked once the roster root is known).""
 MAX_RESENDS = 8
 """Resends a member owes one peer per round: a peer that nacks more is rejected, so a
 misbehaving member cannot make another flood the radio."""
+COMPLAIN_AT = 0.75
+"""How far into its round (a fraction of the timeout) a member still waiting for a peer tells
+the base station whom it waits for (mpccsas/notice.py): before the base station's deadline."""
+CONFIRM_BYTES = 32
 MAX_ROUNDS_AHEAD = 2**20
 """How far past the last announced round an early share may be (ids come from the base
 station's clock in ms, so a restarted base jumps ahead by its downtime); before any announce,
@@ -93,10 +99,22 @@ def round_mask(announce: Announce, group_key: bytes | None) -> masks.Mask:
     )
 
 
+def key_confirmation(announce_digest: bytes, key: bytes) -> bytes:
+    """What every share of a group-masked round carries of the round's group key: a member under
+    another key (a leader that split the key, or a member that lies about it) refuses the share
+    instead of summing vectors under two masks. One-way, bound to the round's announce."""
+    return digest(b"mpccsas/groupkey-confirm\0" + announce_digest + key)
+
+
 def seat_problem(a: Announce, seat: Seat, me: str) -> str | None:
-    """Why ``seat`` is not ``me``'s place in ``a``'s roster (None: it is). Checks the Merkle
-    path of the seat and of every place it names, that every out-neighbour has a place, the
-    leader's place (index 0) in group-masked rounds, and the leader's member list."""
+    """Why ``seat`` is not ``me``'s place in ``a``'s roster (None: it is).
+
+    Checks the Merkle path of the seat and of every place it names; that every out- and
+    in-neighbour has a place; that the base station sits nowhere in it and the dummy only where
+    the announce declares it (last, as a sink that sends no shares); that the ids of every place
+    the seat proves, ours included, ascend with their indices (the roster is sorted, so the
+    leader at index 0 is the smallest id); and, in group-masked rounds, the leader's place and
+    the leader's own member list (sorted, itself first, as long as the announce says)."""
     if seat.node != me or seat.round_id != a.round_id:
         return "seat for another node or round"
     own = roster.leaf(seat.index, me, roster.detail(seat.out, seat.ins))
@@ -110,14 +128,35 @@ def seat_problem(a: Announce, seat: Seat, me: str) -> str | None:
         places[place.node] = place.index
     if any(t not in places for t in seat.out):
         return "an out-neighbour has no place in the roster"
-    if a.mask is not MaskMode.AFFINE:
+    if any(t not in places for t in seat.ins):
+        return "an in-neighbour has no place in the roster"
+    named = {*seat.out, *seat.ins, *seat.members, *places, a.leader}
+    if a.base in named or me == a.base:
+        return "the base station is named in the seat"
+    if a.dummy is not None:
+        if a.dummy in seat.ins or a.dummy in seat.members or a.dummy == a.leader:
+            return "the dummy is named as a member"
+        if (me == a.dummy and seat.index != a.n_contributors - 1) or places.get(a.dummy, a.n_contributors - 1) != (
+            a.n_contributors - 1
+        ):
+            return "the dummy sits last in the roster"
+    held = {v: i for v, i in places.items() if v != a.dummy}
+    if me != a.dummy:
+        held[me] = seat.index
+    ordered = sorted(held.items(), key=lambda item: item[1])
+    if any(i >= a.n_members for _, i in ordered) or len({i for _, i in ordered}) != len(ordered):
+        return "a member's place is outside the member count, or shared"
+    if any(u >= v for (u, _), (v, _) in itertools.pairwise(ordered)):
+        return "the roster's ids do not ascend with their places"
+    if a.mask is not MaskMode.AFFINE and me != a.dummy:
         if me == a.leader:
-            if seat.index != 0 or roster.members_digest(seat.members) != a.members_digest:
+            members = seat.members
+            if (seat.index != 0 or len(members) != a.n_members or members[:1] != (me,)
+                    or any(u >= v for u, v in itertools.pairwise(members))
+                    or roster.members_digest(members) != a.members_digest):  # fmt: skip
                 return "the leader's seat does not list the announced members"
-        elif places.get(a.leader) != 0:
+        elif places.get(a.leader) != 0 or not a.leader < me:
             return "the leader has no place at the roster's head"
-    if a.dummy is not None and me == a.dummy and seat.index != a.n_contributors - 1:
-        return "the dummy sits last in the roster"
     return None
 
 
@@ -175,6 +214,14 @@ class _Round:
     """A refinement round's zoomed grid, which we worked out ourselves (None: the announced grid)."""
     refine_problem: str | None = None
     """Why we cannot take part in this refinement round (we sit it out), or None."""
+    confirm: bytes | None = None
+    """key_confirmation of our group key (group masks), once we hold the key."""
+    unconfirmed: dict[str, bytes] = field(default_factory=dict)
+    """Sender -> the key confirmation its share carried, while we wait for the key ourselves."""
+    other_key: set[str] = field(default_factory=set)
+    """Senders whose shares came under another group key than ours (refused)."""
+    complain_at: float = float("inf")
+    """When we tell the base station whom we still wait for (once)."""
 
 
 class ParticipantMachine:
@@ -249,7 +296,7 @@ class ParticipantMachine:
         """When :meth:`tick` next has something to do (None: nothing pending)."""
         r = self._round
         if r is not None and r.phase in WAITING:
-            return min(r.deadline, r.nack_at)
+            return min(r.deadline, r.nack_at, r.complain_at)
         if r is not None and r.phase in IN_PROGRESS:
             return r.deadline
         return None
@@ -259,11 +306,15 @@ class ParticipantMachine:
         if r is not None and r.phase in IN_PROGRESS and now > r.deadline:
             r.phase = Phase.ABORTED
             return [RoundFailed(r.announce.round_id, "deadline passed")]
+        out: list[Output] = []
+        if r is not None and r.phase in WAITING and now >= r.complain_at:
+            r.complain_at = float("inf")
+            out.append(self._notice(r, Notice(self._waits_for(r))))
         if r is not None and r.phase in WAITING and now >= r.nack_at:
             r.nack_at = now + self._resend_after(r.announce)
             r.nacks += 1
-            return [self._nack(r, peer) for peer in self._owed(r)]
-        return []
+            out.extend(self._nack(r, peer) for peer in self._owed(r))
+        return out
 
     def _resend_after(self, a: Announce) -> float:
         """``resend_s`` if set; else twice the longest of our recent rounds' waits for their
@@ -282,7 +333,24 @@ class ParticipantMachine:
         """Who still owes us a share (or, while we wait for it, the group key)."""
         if r.phase is Phase.AWAITING_KEY:
             return [r.announce.leader]
-        return sorted(r.expected - set(r.vectors))
+        return sorted(r.expected - set(r.vectors) - r.other_key)
+
+    def _waits_for(self, r: _Round) -> tuple[str, ...]:
+        """Whom we name to the base station as still owing us: the leader for a key we lack or
+        that did not match a share's, and the senders of shares that are missing."""
+        who = set(r.expected - set(r.vectors) - r.other_key)
+        if r.phase is Phase.AWAITING_KEY or r.other_key:
+            who.add(r.announce.leader)
+        who.discard(self.node_id)
+        if not who:  # our own leader's key matched nobody's: the senders it did not match
+            who = set(r.other_key)
+        return tuple(sorted(who))
+
+    def _notice(self, r: _Round, notice: Notice) -> Nack:
+        """A notice to the base station (mpccsas/notice.py), sealed to it like a nack."""
+        a = r.announce
+        bound = Binding("nack", self._sealer.zone, a.round_id, self.node_id, a.base, r.digest)
+        return Nack(a.round_id, self.node_id, a.base, self._sealer.seal(bound, notice.encode()))
 
     def _nack(self, r: _Round, peer: str) -> Nack:
         bound = Binding("nack", self._sealer.zone, r.announce.round_id, self.node_id, peer, r.digest)
@@ -325,11 +393,13 @@ class ParticipantMachine:
         out: list[Output] = [Accepted(a.round_id, "seat", a.base)] if self.transcript else []
         refusal = self._refusal(a, seat)
         if refusal is not None:
-            # Refused rounds are followed as an observer: nothing is sent, whatever the reason.
+            # Refused rounds are followed as an observer. The base station is told only that we
+            # sit it out: the same notice at the same moment whatever the reason.
             r.phase = Phase.IDLE
-            return [*out, Refused(a.round_id, refusal)]
+            return [*out, Refused(a.round_id, refusal), self._notice(r, Notice())]
         r.seat, r.expected, r.phase = seat, frozenset(seat.ins), Phase.SHARING
         r.started, r.nack_at = now, now + self._resend_after(a)
+        r.complain_at = r.deadline - (1.0 - COMPLAIN_AT) * a.timeout_s
         out.extend(self._start(r))
         for key in sorted(k for k in self._buffer if k[0] == a.round_id):
             share = self._buffer.pop(key)
@@ -370,14 +440,23 @@ class ParticipantMachine:
             if r.received[s.sender] == s.sealed:
                 return []
             raise self._error("second, different share from the same sender", s)
+        a = r.announce
         try:
-            vec = codec.decode_vector(self._sealer.unseal(self._share_binding(s, r.digest), s.sealed))
+            plain = self._sealer.unseal(self._share_binding(s, r.digest), s.sealed)
+            confirm = b""
+            if a.mask is not MaskMode.AFFINE:
+                confirm, plain = plain[:CONFIRM_BYTES], plain[CONFIRM_BYTES:]
+                if len(confirm) != CONFIRM_BYTES:
+                    raise CodecError("share carries no group key confirmation")
+            vec = codec.decode_vector(plain)
         except (AuthError, CodecError) as exc:
             raise self._error(f"share rejected: {exc}", s) from exc
-        a = r.announce
         if vec.dtype != a.dtype or len(vec) != a.grid_m:
             raise self._error(f"share is {vec.dtype}[{len(vec)}], round needs {a.dtype}[{a.grid_m}]", s)
         r.received[s.sender] = s.sealed
+        if confirm and not self._key_matches(r, s.sender, confirm):
+            r.other_key.add(s.sender)
+            raise self._error("share under another group key than ours", s)
         r.vectors[s.sender] = vec.array()
         accepted = [Accepted(s.round_id, "share", s.sender, tuple(vec.array().tolist()))] if self.transcript else []
         return [*accepted, *self._maybe_aggregate(r, now)]
@@ -402,6 +481,11 @@ class ParticipantMachine:
 
     def _take_key(self, r: _Round, key: bytes, now: float) -> list[Output]:
         raise self._error("this node takes no group key")
+
+    def _key_matches(self, r: _Round, sender: str, confirm: bytes) -> bool:
+        """Whether a share's group key confirmation is our key's (or, while we wait for the
+        key, kept to be checked when it comes). The dummy holds no key: it checks nothing."""
+        return True
 
     def _on_nack(self, n: Nack, now: float) -> list[Output]:
         r = self._current()
@@ -630,7 +714,11 @@ class VehicleMachine(ParticipantMachine):
 
     def _refusal(self, a: Announce, seat: Seat) -> str | None:
         policy = None if self._policy is None else self._policy.refusal(a, seat)
-        return policy if policy is not None else self._current().refine_problem
+        if policy is not None:
+            return policy
+        if not [t for t in seat.ins if t != a.dummy]:
+            return "in_neighbours"  # whatever the policy: our aggregate would be our kept share alone
+        return self._current().refine_problem
 
     # ------------------------------------------------------------ refinement (refine.py)
     def _carry(self, prev: _Round | None, fresh: _Round, now: float) -> list[Output]:
@@ -725,7 +813,21 @@ class VehicleMachine(ParticipantMachine):
         if r.phase is not Phase.AWAITING_KEY:
             raise self._error("group key after this node already shared", None, r.announce.leader)
         r.phase = Phase.SHARING
-        return [*self._share(r, key), *self._maybe_aggregate(r, now)]
+        out = self._share(r, key)
+        # Shares that came before the key: each must have been sealed under this very key.
+        for sender, confirm in sorted(r.unconfirmed.items()):
+            if confirm != r.confirm:
+                r.other_key.add(sender)
+                r.vectors.pop(sender, None)
+                out.append(Rejected(r.announce.round_id, sender, "share under another group key than ours"))
+        r.unconfirmed.clear()
+        return [*out, *self._maybe_aggregate(r, now)]
+
+    def _key_matches(self, r: _Round, sender: str, confirm: bytes) -> bool:
+        if r.confirm is None:
+            r.unconfirmed[sender] = confirm  # checked when the key comes (_take_key)
+            return True
+        return confirm == r.confirm
 
     def _share(self, r: _Round, key: bytes | None) -> list[Output]:
         """Mask our cost, split it into deg+ + 1 shares, keep one, seal one to each out-neighbour."""
@@ -734,6 +836,9 @@ class VehicleMachine(ParticipantMachine):
         values = r.values
         r.mask = round_mask(a, key)
         r.group_key = key
+        prefix = b""
+        if key is not None:
+            r.confirm = prefix = key_confirmation(r.digest, key)
         assert r.seat is not None
         outs = r.seat.out
         k = len(outs) + 1
@@ -751,7 +856,7 @@ class VehicleMachine(ParticipantMachine):
         out: list[Output] = []
         for recipient, share in zip(outs, shares[1:], strict=True):
             bound = Binding("share", self._sealer.zone, a.round_id, self.node_id, recipient, r.digest)
-            sealed = self._sealer.seal(bound, codec.encode_vector(Vector.of(share)))
+            sealed = self._sealer.seal(bound, prefix + codec.encode_vector(Vector.of(share)))
             msg = Share(a.round_id, self.node_id, recipient, sealed)
             r.sent.setdefault(recipient, []).append(msg)
             out.append(msg)

@@ -30,6 +30,7 @@ rule. Example (configs/paper_case1.toml)::
     masks = ["affine"]      # default ["group", "group-permuted"]; must include [round] mask
     min_members = 3         # rounds with fewer members are refused (the base skips them)
     min_out = 1             # out-neighbours that are vehicles, not the dummy
+    min_in = 1              # in-neighbours (vehicles that share with it); at least 1
     advice_kmh = [5.0, 140.0]  # the road's safe band: advice outside it is never adopted
 
     [[fleet]]               # static fleets: ids are <model>-<n>, n = 1..count
@@ -54,7 +55,7 @@ from mpccsas.basestation import RoundParams
 from mpccsas.errors import ConfigError
 from mpccsas.grid import SpeedGrid
 from mpccsas.messages import Arithmetic, MaskMode, valid_id
-from mpccsas.policy import DEFAULT_MASKS, GraphCheck, Policy
+from mpccsas.policy import DEFAULT_MASKS, GraphCheck, Policy, RoleOf
 from mpccsas.refine import Refine
 
 TOPOLOGIES = ("ring", "complete", "random-out", "bridge")
@@ -80,6 +81,7 @@ class PolicyConfig:
     masks: frozenset[MaskMode] = DEFAULT_MASKS
     min_members: int = 3
     min_out: int = 1
+    min_in: int = 1
     advice_kmh: tuple[float, float] | None = None
     """None: the grid's range."""
 
@@ -105,15 +107,17 @@ class ZoneConfig:
     def zone(self) -> str:
         return self.round.zone
 
-    def vehicle_policy(self, graph_check: GraphCheck | None = None) -> Policy:
+    def vehicle_policy(self, graph_check: GraphCheck | None = None, role_of: RoleOf | None = None) -> Policy:
         """The policy a vehicle of this zone holds: ``[policy]``, and ``[round]``'s public
-        parameters (grid, cost bound, arithmetic, mapping, vertex), which an announce must repeat."""
+        parameters (grid, cost bound, arithmetic, mapping, vertex), which an announce must repeat;
+        ``role_of``: the certified roles the vehicle knows (every id a seat names is checked)."""
         r, p = self.round, self.policy
         band = p.advice_kmh or (r.grid.lo_kmh, r.grid.hi_kmh)
         return Policy(
-            masks=p.masks, min_members=p.min_members, min_out=p.min_out, advice_kmh=band, zone=r.zone,
-            grid=r.grid, cost_bound=r.cost_bound, arithmetic=r.arithmetic, mapping=(r.affine_a, r.affine_b),
-            graph_check=graph_check, refine=r.refine, vertex=r.vertex,
+            masks=p.masks, min_members=p.min_members, min_out=p.min_out, min_in=p.min_in, advice_kmh=band,
+            zone=r.zone, grid=r.grid, cost_bound=r.cost_bound, arithmetic=r.arithmetic,
+            mapping=(r.affine_a, r.affine_b), graph_check=graph_check, role_of=role_of, refine=r.refine,
+            vertex=r.vertex,
         )  # fmt: skip
 
     def vehicle_ids(self) -> list[tuple[str, str]]:
@@ -267,7 +271,7 @@ def _refine(table: object) -> Refine | None:
 def _policy(table: dict[str, Any], params: RoundParams) -> PolicyConfig:
     if not isinstance(table, dict):
         raise ConfigError("policy: must be a table")
-    _only(table, {"masks", "min_members", "min_out", "advice_kmh"}, "policy")
+    _only(table, {"masks", "min_members", "min_out", "min_in", "advice_kmh"}, "policy")
     names = _get(table, "masks", list, "policy", sorted(m.value for m in DEFAULT_MASKS))
     try:
         masks = frozenset(MaskMode(n) for n in names)
@@ -277,8 +281,12 @@ def _policy(table: dict[str, Any], params: RoundParams) -> PolicyConfig:
         raise ConfigError(f"policy.masks: the zone's own mask {params.mask.value!r} must be allowed, got {names}")
     min_members = _get(table, "min_members", int, "policy", 3)
     min_out = _get(table, "min_out", int, "policy", 1)
+    min_in = _get(table, "min_in", int, "policy", 1)
     if min_members < 1 or min_out < 0:
         raise ConfigError(f"policy: min_members must be >= 1 and min_out >= 0, got {min_members}, {min_out}")
+    if min_in < 1:
+        raise ConfigError(f"policy.min_in: must be >= 1 (a member with no in-neighbour would send the base its "
+                          f"kept share alone), got {min_in}")  # fmt: skip
     band = table.get("advice_kmh")
     if band is not None:
         ok = isinstance(band, list) and len(band) == 2 and all(
@@ -286,7 +294,7 @@ def _policy(table: dict[str, Any], params: RoundParams) -> PolicyConfig:
         if not ok or not 0 <= band[0] < band[1]:
             raise ConfigError(f"policy.advice_kmh: must be [lo, hi] km/h with 0 <= lo < hi, got {band!r}")
         band = (float(band[0]), float(band[1]))
-    return PolicyConfig(masks, min_members, min_out, band)
+    return PolicyConfig(masks, min_members, min_out, min_in, band)
 
 
 def load(path: Path, zone: str | None = None) -> ZoneConfig:

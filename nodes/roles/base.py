@@ -111,11 +111,14 @@ class BaseNode:
     share with, or too few members)."""
     refine_due: bool = False
     """A round was just decided and the zone refines: its refinement round goes next."""
+    sit_out_next: set[str] = field(default_factory=set)
+    """Members that sat the last round out by their policy (they told us): the re-run goes
+    without them, the round after with them again."""
 
     def on_item(self, item: Item) -> None:
         if item.tag == "member":
             self._on_member(topics.last_chunk(item.key), joined=item.kind == "put")
-        elif item.tag == "aggregate":
+        elif item.tag in ("aggregate", "notice"):
             decoded = self.rt.decode(item)
             if decoded is not None:
                 if getattr(decoded[1], "round_id", None) == self.timing.round_id:
@@ -216,7 +219,7 @@ class BaseNode:
         """Who a round can include: checked-in members not excluded for stalling, and in
         lockstep only those the bridge still sees in the zone (a car that left is being
         stopped: no point waiting for it)."""
-        present = self.members - self.excluded()
+        present = self.members - self.excluded() - self.sit_out_next
         if self.schedule == "step" and self.bridge_members is not None:
             return sorted(present & self.bridge_members)
         return sorted(present)
@@ -248,6 +251,7 @@ class BaseNode:
 
     def _start_round(self, now: float) -> None:
         present = self.round_members()
+        self.sit_out_next = set()
         rid = self.machine.next_round_id
         # Only rounds the vehicles' policy accepts: members without a vehicle to share with sit
         # out, and too small a group gets no round (its members would be exposed).
@@ -339,6 +343,7 @@ class BaseNode:
                 plan = self.machine.plan
                 members = plan.members if plan is not None and plan.announce.round_id == o.round_id else ()
                 blamed = self._blame(o)
+                self.sit_out_next = set(self.machine.sat_out()) if o.reason.startswith("sat out") else set()
                 self._report(o.round_id, "aborted", members, reason=o.reason, wire_index=-1, blamed=blamed)
                 # Re-run at once with who is still present (in lockstep: for the same step).
                 self.next_round_at = time.monotonic()
@@ -403,12 +408,15 @@ def run(args: argparse.Namespace) -> int:
             # issued before (it issues far fewer than one per ms), so running vehicles, which
             # refuse stale rounds, accept its first announce.
             first = max(1, time.time_ns() // 1_000_000)
-            machine = BaseStationMachine(keys.identity.node_id, zone.round, dummy_id=args.dummy_id, first_round=first)
+            machine = BaseStationMachine(keys.identity.node_id, zone.round, dummy_id=args.dummy_id, first_round=first,
+                                         sealer=rt.keyring)  # fmt: skip
             node = BaseNode(
                 rt, machine, zone, args.period or zone.period_s, args.min_members, args.dummy_id,
                 schedule=args.schedule, checkin_timeout_s=args.checkin_timeout,
             )  # fmt: skip
             rt.subscribe(topics.aggregate(zone.zone), "aggregate")
+            # Members' notices (mpccsas/notice.py): sealed nacks to us.
+            rt.subscribe(topics.nack(zone.zone, keys.identity.node_id), "notice", "nack")
             rt.subscribe(topics.graph(zone.zone), "graph")
             if args.transcript is not None:
                 node.transcript = Transcript(args.transcript)

@@ -2,15 +2,19 @@
 vehicles, so a vehicle can recompute what an honest base station would announce.
 
 For the configured topologies (ring, complete, random-out seeded by the round id) a member's
-out-neighbours are a function of its roster index, the member count and the round id alone,
-so each vehicle checks the out-neighbours of its seat against it (:func:`graph_check`), by the
-roster places its seat proves: a base station that edits the graph is refused. For the
-``bridge`` topology the truth is the SUMO bridge's signed radio graph
-of the announce's epoch (:class:`RadioTruth`): a vehicle shares only with cars the bridge says
-it can hear.
+out- and in-neighbours are a function of its roster index, the member count and the round id
+alone, so each vehicle checks both lists of its seat against it (:func:`graph_check`), by the
+roster places its seat proves: a base station that edits the graph, or empties a member's
+in-neighbours so that its aggregate is its kept share alone, is refused. For the ``bridge``
+topology the truth is the SUMO bridge's signed radio graph of the announce's epoch
+(:class:`RadioTruth`), which must be the newest the vehicle holds or the one before: a vehicle
+shares only with cars the bridge says it can hear, and takes shares only from cars that hear
+it.
 """
 
 from __future__ import annotations
+
+from collections import Counter
 
 import numpy as np
 
@@ -59,24 +63,34 @@ def random_out(seed: int, round_id: int, index: int, n: int, degree: int) -> lis
     return sorted(int(j) + (1 if j >= index else 0) for j in picks)
 
 
+def random_in(seed: int, round_id: int, index: int, n: int, degree: int) -> list[int]:
+    """The roster indices that share with member ``index`` of ``n`` in a random-out round (each
+    member's :func:`random_out` recomputed: n draws)."""
+    return [j for j in range(n) if j != index and index in random_out(seed, round_id, j, n, degree)]
+
+
 def graph_check(cfg: GraphConfig, me: str) -> GraphCheck | None:
-    """For a configured topology, a check that the out-neighbours of ``me``'s seat are the
-    roster places the topology gives for its index, the member count and the round (None for
-    ``bridge``). The places are Merkle-proved against the announce (vehicle.seat_problem)."""
+    """For a configured topology, a check that the out- and in-neighbours of ``me``'s seat are
+    the roster places the topology gives for its index, the member count and the round (None
+    for ``bridge``). The places are Merkle-proved against the announce (vehicle.seat_problem),
+    and the dummy is never an in-neighbour there."""
     if cfg.topology not in CONFIGURED:
         return None
 
     def check(a: Announce, seat: Seat) -> str | None:
         n, i = a.n_members, seat.index
         if cfg.topology == "ring":
-            expected = [(i + 1) % n] if n > 1 else []
+            outs = [(i + 1) % n] if n > 1 else []
+            ins = [(i - 1) % n] if n > 1 else []
         elif cfg.topology == "complete":
-            expected = [j for j in range(n) if j != i]
+            outs = ins = [j for j in range(n) if j != i]
         else:
-            expected = random_out(cfg.seed, a.round_id, i, n, cfg.out_degree)
+            outs = random_out(cfg.seed, a.round_id, i, n, cfg.out_degree)
+            ins = random_in(cfg.seed, a.round_id, i, n, cfg.out_degree)
         places = {p.node: p.index for p in seat.places}
-        got = sorted(places[t] for t in seat.out if t != a.dummy)
-        return None if got == sorted(expected) and i < n else "graph"
+        got_out = sorted(places.get(t, -1) for t in seat.out if t != a.dummy)
+        got_in = sorted(places.get(t, -1) for t in seat.ins)
+        return None if (got_out, got_in) == (sorted(outs), sorted(ins)) and i < n else "graph"
 
     return check
 
@@ -85,12 +99,14 @@ def round_members_for(
     members: list[str], cfg: GraphConfig, policy: PolicyConfig, round_id: int, bridge: dict[str, list[str]] | None
 ) -> tuple[list[str], Digraph]:
     """Who an honest base station includes, and the graph: members with fewer than
-    ``policy.min_out`` vehicle out-neighbours sit the round out (recomputed until none is left),
-    and a round with fewer than ``policy.min_members`` has nobody (returns ``[]``)."""
+    ``policy.min_out`` vehicle out-neighbours or ``policy.min_in`` in-neighbours sit the round
+    out (recomputed until none is left), and a round with fewer than ``policy.min_members`` has
+    nobody (returns ``[]``)."""
     current = sorted(members)
     while True:
         graph = build_graph(current, cfg, round_id, bridge)
-        keep = [v for v in current if len(graph.out.get(v, ())) >= policy.min_out]
+        heard = Counter(t for v in current for t in graph.out.get(v, ()))
+        keep = [v for v in current if len(graph.out.get(v, ())) >= policy.min_out and heard[v] >= policy.min_in]
         if keep == current:
             break
         current = keep
@@ -100,23 +116,34 @@ def round_members_for(
 
 
 class RadioTruth:
-    """The bridge's signed radio graphs of the last KEEP_EPOCHS epochs, as one vehicle sees them."""
+    """The bridge's signed radio graphs of the last KEEP_EPOCHS epochs, as one vehicle sees them:
+    whom it can reach, and who can reach it."""
 
     def __init__(self, me: str) -> None:
         self.me = me
         self._out: dict[int, frozenset[str]] = {}
+        self._in: dict[int, frozenset[str]] = {}
 
     def add(self, epoch: int, out: dict[str, list[str]]) -> None:
         self._out[epoch] = frozenset(out.get(self.me, ()))
+        self._in[epoch] = frozenset(v for v, targets in out.items() if self.me in targets)
         while len(self._out) > KEEP_EPOCHS:
-            del self._out[min(self._out)]
+            oldest = min(self._out)
+            del self._out[oldest], self._in[oldest]
 
     def knows(self, epoch: int) -> bool:
         return epoch in self._out
 
     def check(self, a: Announce, seat: Seat) -> str | None:
-        """``me``'s seated out-neighbours must be radio neighbours at the announce's epoch."""
+        """``me``'s seated out-neighbours must be cars it reaches, and its in-neighbours cars
+        that reach it, at the announce's epoch, which must be the newest graph we hold or the
+        one before (a base station must not pick an old road to cut a group from)."""
         heard = self._out.get(a.epoch)
         if heard is None:
             return "graph_unknown"
-        return None if all(t in heard for t in seat.out if t != a.dummy) else "graph"
+        recent = sorted(self._out)[-2:]
+        if a.epoch not in recent:
+            return "graph_stale"
+        if not all(t in heard for t in seat.out if t != a.dummy):
+            return "graph"
+        return None if all(v in self._in[a.epoch] for v in seat.ins) else "graph"

@@ -462,7 +462,9 @@ def run(args: argparse.Namespace) -> int:
         draw = bytes_source(os.urandom)
         here = load_zone(a.config, a.zone) if a.config is not None else None
         check = truth.check if truth is not None else (graph_check(here.graph, me) if here is not None else None)
-        policy = Policy() if here is None else here.vehicle_policy(check)
+        # Every id a seat names is checked against the certificates this node verified itself.
+        roles = rt.roles.get
+        policy = Policy(role_of=roles) if here is None else here.vehicle_policy(check, roles)
         return VehicleMachine(me, a.base_id, model, rt.keyring, draw, policy=policy)
 
     # The bridge topology's truth is the bridge's signed radio graph, a fresh one in every zone

@@ -17,7 +17,7 @@ from mpccsas.events import Refused
 from mpccsas.fakelink import FakeLink, make_keyrings
 from mpccsas.graph import Digraph
 from mpccsas.grid import SpeedGrid
-from mpccsas.messages import Announce, Arithmetic, MaskMode, Seat, Share
+from mpccsas.messages import Announce, Arithmetic, MaskMode, Nack, Seat, Share
 from mpccsas.optimum import grid_optimum
 from mpccsas.policy import Policy
 from mpccsas.sharing import numpy_source
@@ -88,7 +88,10 @@ def test_a_one_member_round_is_refused() -> None:
     a, seats = start(link.base, IDS[:1], Digraph.from_edges(IDS[:1], {}))
     assert a.n_members == 1 and seats[IDS[0]].out == ("dummy",)
     assert parts[IDS[0]].handle(a, 0.0, "base") == []
-    assert parts[IDS[0]].handle(seats[IDS[0]], 0.0, "base") == [Refused(a.round_id, "members")]
+    outputs = parts[IDS[0]].handle(seats[IDS[0]], 0.0, "base")
+    assert outputs[0] == Refused(a.round_id, "members")
+    # and one notice to the base station, the same whatever the reason: "I sit this one out"
+    assert [type(o) for o in outputs[1:]] == [Nack] and outputs[1].recipient == "base"
 
 
 def test_a_graph_where_every_member_shares_only_with_the_dummy_is_refused() -> None:
@@ -147,10 +150,17 @@ def test_in_the_bridge_topology_a_vehicle_shares_only_with_cars_the_bridge_says_
     a, seats = start(link.base, IDS, Digraph.ring(IDS), epoch=7)
     seat = seats[IDS[0]]
     assert radio.check(a, seat) == "graph_unknown"  # no signed graph of epoch 7 yet
-    radio.add(7, {IDS[0]: [IDS[2]]})  # the bridge: IDS[0] hears only IDS[2], not its ring successor
+    pred = IDS[-1]  # its ring predecessor, which shares with it
+    radio.add(7, {IDS[0]: [IDS[2]], pred: [IDS[0]]})  # the bridge: IDS[0] reaches only IDS[2], not its successor
     assert radio.check(a, seat) == "graph"
-    radio.add(7, {IDS[0]: [IDS[1], IDS[2]]})
+    radio.add(7, {IDS[0]: [IDS[1], IDS[2]]})  # it reaches its successor, but its predecessor does not reach it
+    assert radio.check(a, seat) == "graph"
+    radio.add(7, {IDS[0]: [IDS[1], IDS[2]], pred: [IDS[0]]})
     assert radio.check(a, seat) is None
+    radio.add(8, {})
+    assert radio.check(a, seat) is None  # the graph before the newest still counts
+    radio.add(9, {})
+    assert radio.check(a, seat) == "graph_stale"  # an older one does not: the base picks no old road
 
 
 @pytest.mark.parametrize("topology", ["ring", "random-out", "complete"])
@@ -175,6 +185,6 @@ def test_every_honest_seat_passes_its_topology_check_and_an_edited_one_does_not(
         place = next(p for s in seats.values() for p in s.places if p.node == strangers[0])
         edited = dataclasses.replace(seat, out=(strangers[0], *seat.out[1:]), places=(place, *seat.places[1:]))
     else:
-        edited = dataclasses.replace(seat, out=seat.out[1:], places=seat.places[1:])
+        edited = dataclasses.replace(seat, out=seat.out[1:])
     check = graph_check(cfg, victim)
     assert check is not None and check(a, edited) == "graph"

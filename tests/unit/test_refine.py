@@ -23,7 +23,7 @@ from mpccsas.refine import Refine, two_round_oracle, zoom
 from mpccsas.vehicle import VehicleMachine
 from nodes.net.zone_config import parse
 from tests.unit.test_codec_auth import announce
-from tests.unit.test_rounds import build, random_fleet
+from tests.unit.test_rounds import build, random_fleet, random_graph
 
 GRID = SpeedGrid(5.0, 140.0, 10)  # step 15 km/h
 
@@ -160,7 +160,7 @@ def test_refinement_advises_the_zoomed_arg_min_in_every_mask_mode(mask: MaskMode
     ids = [v for v, _ in fleet]
     rng = np.random.default_rng(seed)
     # some members are sinks: the dummy takes part in both rounds
-    graph = Digraph.from_edges(ids, {v: [u for u in ids if u != v and rng.random() < 0.4] for v in ids})
+    graph = random_graph(rng, ids, 0.4)
     link, base, _ = build(fleet, _params(mask), seed)
     first, second = link.run_refined(ids, graph)
     assert second is not None and not second.failed and not second.rejected and not first.rejected

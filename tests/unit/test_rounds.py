@@ -71,6 +71,16 @@ def enter(machine, a: Announce, now: float = 0.0) -> list:  # type: ignore[no-un
     return out
 
 
+def random_graph(rng: np.random.Generator, ids: list[str], p: float) -> Digraph:
+    """Each edge with probability ``p``, so some members are sinks (they need the dummy); but
+    every member hears someone, else its aggregate would be its kept share alone (it refuses)."""
+    out = {v: [u for u in ids if u != v and rng.random() < p] for v in ids}
+    for i, v in enumerate(ids):
+        if not any(v in targets for targets in out.values()):
+            out[ids[i - 1]].append(v)
+    return Digraph.from_edges(ids, out)
+
+
 def random_fleet(rng: np.random.Generator, n: int):  # type: ignore[no-untyped-def]
     """Arbitrary (non-convex, discontinuous) costs: random step functions plus noise."""
     fleet = []
@@ -95,8 +105,7 @@ def test_masked_aggregate_argmin_equals_plain_argmin(arithmetic: Arithmetic, mas
     grid = SpeedGrid(5.0, 140.0, int(rng.integers(5, 60)))
     ids = [v for v, _ in fleet]
     # a random graph: some members end up as sinks and need the dummy
-    out = {v: [u for u in ids if u != v and rng.random() < 0.3] for v in ids}
-    graph = Digraph.from_edges(ids, out)
+    graph = random_graph(rng, ids, 0.3)
     params = RoundParams(grid=grid, arithmetic=arithmetic, mask=mask, affine_a=3.0, affine_b=-7.0)
     link, _, _ = build(fleet, params, seed)
     outcome = link.run_round(ids, graph)
@@ -414,15 +423,15 @@ def test_capacity_is_checked_before_announcing() -> None:
 @pytest.mark.parametrize("mask", [MaskMode.AFFINE, MaskMode.GROUP, MaskMode.GROUP_PERMUTED])
 @pytest.mark.parametrize("seed", range(4))
 def test_ties_go_to_the_highest_speed_in_every_mask_mode(mask: MaskMode, seed: int) -> None:
-    """A zero-CO2 car alone, or trucks whose curve is flat above their cap: the group is
+    """Zero-CO2 cars alone, or trucks whose curve is flat above their cap: the group is
     indifferent, and the advice must be the oracle's (highest tied speed), not a random one."""
     zero = CallableCost("bev", lambda s: np.zeros_like(s))
     capped = CallableCost("truck", lambda s: np.where(s > 90.0, 1000.0, 1000.0 + (90.0 - s)))
-    for fleet in ([("bev", zero)], [("t1", capped), ("t2", capped)], [("bev", zero), ("t1", capped)]):
+    for fleet in ([("bev", zero), ("bev2", zero)], [("t1", capped), ("t2", capped)], [("bev", zero), ("t1", capped)]):
         ids = [v for v, _ in fleet]
         grid = SpeedGrid(5.0, 140.0, 28)
         link, _, _ = build(fleet, RoundParams(grid=grid, mask=mask), seed=seed)
-        outcome = link.run_round(ids, Digraph.ring(ids) if len(ids) > 1 else Digraph.from_edges(ids, {}))
+        outcome = link.run_round(ids, Digraph.ring(ids))
         want = grid_optimum([m for _, m in fleet], grid)
         assert want[1] == 140.0
         assert {a.grid_index for a in outcome.advice.values()} == {want[0]}, (mask, ids)
@@ -524,25 +533,22 @@ def test_an_early_share_of_the_first_round_is_kept_whatever_its_id() -> None:
 
 @pytest.mark.parametrize("topology", ["ring", "complete"])
 def test_the_base_names_the_member_that_withheld_its_shares(topology: str) -> None:
-    ids = ["a", "b", "c", "d"]
+    """Its out-neighbours tell the base station whom they still wait for (mpccsas/notice.py):
+    the withholder alone is named, never the members it starved (before, on a ring, its
+    successor was named with it)."""
+    fleet = [(f"{t}-1", TABLE_I[t]) for t in list(TABLE_I)[:4]]
+    ids = [v for v, _ in fleet]
     graph = (
         Digraph.ring(ids)
         if topology == "ring"
         else Digraph.from_edges(ids, {v: [u for u in ids if u != v] for v in ids})
     )
-    base = BaseStationMachine("base", RoundParams(grid=SpeedGrid(5, 140, 8)))
-    a = _start(base, ids, graph, 0.0)
-    ad = codec.announce_digest(a)
-    withholder = "b"
-    waiting = set(SEATS[a.round_id][withholder].out)  # its out-neighbours never get its share
-    for v in ids:
-        if v not in waiting:
-            base.handle(Aggregate(a.round_id, v, Vector.of(np.zeros(8, np.uint64)), "base", ad), 0.0, v)
-    assert base.tick(10.0)  # deadline: aborted
-    if topology == "complete":
-        assert base.suspects() == (withholder,)  # the one in-neighbour of every missing aggregate
-    else:  # "c got no share from b" and "c kept its aggregate back" look alike: both are named
-        assert base.suspects() == tuple(sorted({withholder, *waiting}))
+    link, base, _ = build(fleet, RoundParams(grid=SpeedGrid(5, 140, 8)), dummy=False)
+    withholder = ids[1]
+    link.drop = lambda _to, m: isinstance(m, Share) and m.sender == withholder
+    outcome = link.run_round(ids, graph)
+    assert outcome.decided is None and outcome.failed
+    assert base.suspects() == (withholder,)
 
 
 def test_a_member_that_keeps_its_aggregate_back_cannot_get_others_named() -> None:
