@@ -5,7 +5,9 @@ vehicles' member tokens, then announces, one after the other, the rounds a curio
 use to read curves: a one-member round under the public mask a=1, b=0; a downgrade from the
 zone's group mask to affine; a graph in which every member's only out-neighbour is the dummy;
 a 2-point grid; a probing cost_bound; a vertex (mpccsas/vertex.py) the zone does not use; an
-edited graph. After each it listens for a while on
+edited graph; and made-up rosters: the base as a member's out-neighbour, in-neighbour or
+leader, a member that hears no one, a leader's list with the base added, a member count the
+roster does not have, the dummy seated as a member. After each it listens for a while on
 ``share/*`` and ``aggregate`` and counts what the vehicles sent for that round. Last comes one
 honest announce (the control: the vehicles must take part in it, or the test proves nothing);
 it decides that round and sends each member its outcome with a vertex offset the announce did not
@@ -31,7 +33,7 @@ from typing import Any
 
 import zenoh
 
-from mpccsas import codec
+from mpccsas import basestation, codec, roster
 from mpccsas.auth import Keyring
 from mpccsas.basestation import BaseStationMachine
 from mpccsas.errors import MpccsasError
@@ -72,8 +74,11 @@ def main(argv: list[str] | None = None) -> int:
     with lifecycle.open_session(zconfig.build_config(zconfig.client_options([args.connect]))) as session:
         z = zone.zone
         cert = keys.cert
+        dummy_cert = keyfiles.load(args.key.parent / "dummy.key").cert
         held = [
             session.declare_queryable(topics.cert(z, "base"), lambda q: q.reply(q.key_expr, cert)),
+            # the dummy's genuine certificate: a member checks that its declared sink is the dummy
+            session.declare_queryable(topics.cert(z, "dummy"), lambda q: q.reply(q.key_expr, dummy_cert)),
             session.declare_subscriber(f"mpccsas/{z}/share/*", lambda s: inbox.put(("share", s.payload.to_bytes()))),
             session.declare_subscriber(topics.aggregate(z), lambda s: inbox.put(("aggregate", s.payload.to_bytes()))),
             session.declare_subscriber(
@@ -99,6 +104,22 @@ def main(argv: list[str] | None = None) -> int:
             (a,) = [m for m in out if isinstance(m, Announce)]
             return a, [m for m in out if isinstance(m, Seat)]
 
+        def forge(order: list[str], out: dict[str, tuple[str, ...]], dummy: str | None = None,
+                  members: tuple[str, ...] | None = None, **changes: Any) -> Round:  # fmt: skip
+            """A roster in the order the cheat likes (the base, the dummy, anyone anywhere), every
+            seat proving itself against it; ``members``: the leader's list, if not the roster."""
+            template = announce(ids, honest_graph)[0]
+            root, made = basestation.seats(
+                tuple(order), out, dummy, template.round_id, template.mask is not MaskMode.AFFINE
+            )
+            listed = members if members is not None else tuple(order)
+            a = dataclasses.replace(
+                template, roster=root, n_members=len(order), n_contributors=len(order) + (dummy is not None),
+                dummy=dummy, leader=order[0], members_digest=roster.members_digest(listed), **changes,
+            )  # fmt: skip
+            made = [dataclasses.replace(s, members=listed) if s.members else s for s in made]
+            return a, [dataclasses.replace(s, announce=a) for s in made if s.node in members_of]
+
         def cheat(r: Round, **changes: Any) -> Round:
             """The same roster (so the seats still prove themselves), other terms, in the
             broadcast and in every seat (which carries the announce its member takes)."""
@@ -106,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
             return a, [dataclasses.replace(seat, announce=a) for seat in r[1]]
 
         honest_graph = build_graph(ids, zone.graph, machine.next_round_id, None)
+        members_of = set(ids)
+        x, y, w = ids[0], ids[1], ids[2]
         attacks: list[tuple[str, Round]] = []
         lone = announce(ids[:1], Digraph.from_edges(ids[:1], {}))
         attacks.append(("one member, public mask 1x+0",
@@ -123,7 +146,25 @@ def main(argv: list[str] | None = None) -> int:
         attacks.append(("a vertex the zone does not use", cheat(probe, mask=MaskMode.GROUP, vertex=True)))
         edited = {v: [ids[i - 1]] for i, v in enumerate(ids)}  # the ring reversed: no member's configured edge
         attacks.append(("graph edit", announce(ids, Digraph.from_edges(ids, edited))))
+        # Made-up rosters (the issue's attacks): the base or the dummy seated as a member, a member
+        # that hears no one, a leader's list with one id more, a member count the roster does not have.
+        attacks.append(("the base as out-neighbour", forge(["base", y, x], {"base": (y,), y: (x,), x: ("base",)})))
+        attacks.append(("the base as in-neighbour", forge([x, y, "base"], {x: (y,), y: ("base",), "base": (x,)})))
+        attacks.append(("the base as leader", forge(["base", x, y], {"base": (x,), x: (y,), y: ("base",)})))
+        attacks.append(("emptied in-neighbours", forge([x, y, w], {x: (y,), y: (w,), w: (y,)})))
+        attacks.append(("an extended member list",
+                        forge([x, y, w], {x: (y,), y: (w,), w: (x,)}, members=(x, y, w, "base"))))  # fmt: skip
+        attacks.append(("a false n_members", cheat(forge([x, y, w], {x: (y,), y: (w,), w: (x,)}),
+                                                   n_members=6, n_contributors=6)))  # fmt: skip
+        attacks.append(("an undeclared dummy", forge(sorted([x, y, "dummy"]), ring_of(sorted([x, y, "dummy"])))))
         attacks.append(("honest control", announce(ids, build_graph(ids, zone.graph, machine.next_round_id, None))))
+        # Whose seat each made-up roster is aimed at (the others in it may see a seat that holds,
+        # and wait for a key or a share that never comes); every seated vehicle, for the rest.
+        victims = {
+            "the base as out-neighbour": [x], "the base as in-neighbour": [x], "the base as leader": [x, y],
+            "emptied in-neighbours": [x], "an extended member list": [x], "a false n_members": [x, y, w],
+            "an undeclared dummy": [x, y],
+        }  # fmt: skip
         for name, (a, seats) in attacks:
             session.put(topics.announce(z), ring.pack(a), congestion_control=zenoh.CongestionControl.BLOCK)
             for seat in seats:
@@ -152,7 +193,8 @@ def main(argv: list[str] | None = None) -> int:
                     continue
                 if getattr(message, "round_id", None) == a.round_id:
                     counts["share"] += 1
-            _emit("attack", name=name, round=a.round_id, shares=counts["share"], aggregates=counts["aggregate"])
+            _emit("attack", name=name, round=a.round_id, shares=counts["share"], aggregates=counts["aggregate"],
+                  victims=victims.get(name, sorted(s.node for s in seats if s.node in members_of)))  # fmt: skip
         # The control round decided, then its outcome sent twice on every member's seat key, MAC'd
         # for it: first with a vertex offset its announce did not call for (mpccsas/vertex.py: it
         # would move the advice half a step), then as decided. Only the second may be adopted.
@@ -166,6 +208,10 @@ def main(argv: list[str] | None = None) -> int:
         _emit("result", round=result.round_id, offset_advised=advised["offset"], genuine_advised=advised["genuine"])
         del held
     return 0
+
+
+def ring_of(order: list[str]) -> dict[str, tuple[str, ...]]:
+    return {v: (order[(i + 1) % len(order)],) for i, v in enumerate(order)}
 
 
 def _decide(machine: BaseStationMachine, ring: Keyring, aggregates: list[bytes]) -> Result:

@@ -33,6 +33,14 @@ ATTACKS = {
     "cost_bound probe": "policy_cost_bound",
     "a vertex the zone does not use": "policy_vertex",
     "graph edit": "policy_graph",
+    # made-up rosters (seat_problem: a counted protocol rejection, or the policy's identity check)
+    "the base as out-neighbour": "protocol",
+    "the base as in-neighbour": "protocol",
+    "the base as leader": "protocol",
+    "emptied in-neighbours": "policy_in_neighbours",
+    "an extended member list": "protocol",
+    "a false n_members": "protocol",
+    "an undeclared dummy": "policy_identity",
 }
 
 
@@ -79,11 +87,17 @@ def test_every_cheating_announce_leaves_the_vehicles_silent(procs: ProcSet, rout
         (stats,) = _events(proc.stdout_lines(), "stats")
         assert stats["rejected"].get("protocol", 0) >= 1, (vid, stats)  # type: ignore[union-attr]  # the offset
         for reason, n in stats["rejected"].items():  # type: ignore[union-attr]
-            if reason.startswith("policy_"):
+            if reason.startswith("policy_") or reason == "protocol":
                 refusals[reason] = refusals.get(reason, 0) + n
-    # The lone member refuses the first; every vehicle refuses each of the others.
-    for reason in set(ATTACKS.values()):
-        assert refusals.get(reason, 0) >= len(vehicles), (reason, refusals)
+    # Every vehicle an attack is aimed at counts it under the attack's reason (and each counts
+    # the control's forged offset as a protocol rejection).
+    expected = {"protocol": len(vehicles)}
+    for name, reason in ATTACKS.items():
+        victims = results[name]["victims"]
+        assert victims, name  # type: ignore[truthy-bool]
+        expected[reason] = expected.get(reason, 0) + len(victims)  # type: ignore[arg-type]
+    for reason, n in expected.items():
+        assert refusals.get(reason, 0) >= n, (reason, n, refusals)
 
 
 def _ns(config: Path) -> object:

@@ -4,9 +4,10 @@ Case 1's six vehicles under the zone's group-permuted mask on a real router, wit
 station and dummy; one vehicle is a cheater:
 
 - a withholder keeps its member token but sends no share: on the ring its out-neighbour's
-  aggregate is missing, and the base station, which cannot tell "no share came" from "the
-  aggregate was kept back", names both; after two aborts in a row both sit out, so the other
-  four's rounds complete again;
+  aggregate is missing, and that out-neighbour tells the base station whom it still waits for
+  (mpccsas/notice.py), so the base names the withholder alone (before, it could not tell "no
+  share came" from "the aggregate was kept back" and named both); after two aborts in a row the
+  withholder sits out, and the other five's rounds complete again;
 - a liar adds -2^63 at the wire position of 5 km/h: the aggregate's minimum is there, but 5 km/h
   is outside the road's safe band (``[policy] advice_kmh = [30, 130]``), so no honest vehicle
   adopts it (README: a liar can steer the advice only inside the band).
@@ -32,7 +33,7 @@ REPO = Path(__file__).resolve().parents[2]
 CASE1 = REPO / "configs" / "paper_case1.toml"
 CHEATER = "R018-1"
 WAITING = "R019-1"
-"""The cheater's only out-neighbour on the ring: the base cannot tell which of the two is silent."""
+"""The cheater's only out-neighbour on the ring: its aggregate is the one missing, never blamed."""
 
 
 def _config(tmp_path: Path) -> Path:
@@ -87,10 +88,10 @@ def test_a_withholding_member_is_named_and_sits_out(procs: ProcSet, router: Rout
     first_ok = next(i for i, r in enumerate(reports) if r["status"] == "ok")
     stalled = [r for r in reports[:first_ok] if r["status"] == "aborted"]
     assert 1 <= len(stalled) <= 2, [(r["status"], r["reason"]) for r in reports[: first_ok + 1]]
-    assert all(r["blamed"] == [CHEATER, WAITING] for r in stalled), stalled
+    assert all(r["blamed"] == [CHEATER] for r in stalled), stalled
     ok = [r for r in reports if r["status"] == "ok"]
-    assert all(not {CHEATER, WAITING} & set(r["members"]) and len(r["members"]) == 4 for r in ok), ok  # type: ignore[arg-type]
-    assert {CHEATER, WAITING} <= set(ok[0]["excluded"])  # type: ignore[arg-type]
+    assert all(CHEATER not in r["members"] and WAITING in r["members"] and len(r["members"]) == 5 for r in ok), ok  # type: ignore[operator,arg-type]
+    assert ok[0]["excluded"] == [CHEATER]
 
 
 @pytest.mark.timeout(180)
