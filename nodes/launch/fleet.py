@@ -32,6 +32,7 @@ from nodes.net.output import console, write_json
 from nodes.net.runtime import NodeRuntime
 from nodes.net.zone_config import ZoneConfig
 from nodes.net.zone_config import load as load_zone
+from nodes.roles.base import START_GRACE_S
 from nodes.roles.models import resolve_model
 from nodes.roles.observer import Observer, RoundView
 
@@ -55,6 +56,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--restart-dead",
         action="store_true",
         help="start again any node that dies (each death and restart is an event in fleet.json)",
+    )
+    parser.add_argument(
+        "--start-grace",
+        type=float,
+        default=START_GRACE_S,
+        metavar="S",
+        help="the base station starts rounds with the vehicles present once S seconds passed without a new "
+        f"check-in (default {START_GRACE_S:g}); fleet.json's never_checked_in names the others",
+    )
+    parser.add_argument(
+        "--kill-at-birth",
+        action="append",
+        default=[],
+        metavar="ID",
+        help="fault injection: SIGKILL vehicle ID the moment its process exists, before it can check in "
+        "(repeatable; each kill is an event in fleet.json)",
     )
     parser.add_argument(
         "--v2v-loss",
@@ -123,6 +140,13 @@ class Fleet:
     """``zygote`` (fork each node from one pre-imported parent) or ``spawn`` (see nodes.launch.starter)."""
     services: set[str] = field(default_factory=lambda: {BASE_ID, DUMMY_ID})
     """The base stations and dummies (stopped after the vehicles)."""
+    start_grace_s: float | None = None
+    """The base station's ``--start-grace`` (None: its default)."""
+    kill_at_birth: frozenset[str] = frozenset()
+    """Vehicles SIGKILLed the moment their process exists (``--kill-at-birth``: fault injection)."""
+    never_checked_in: list[str] | None = None
+    """The expected vehicles the base station's first recorded round report names as absent
+    (None until a round is recorded)."""
 
     def __post_init__(self) -> None:
         self.provisioner = keyfiles.Provisioner(self.out / "keys")
@@ -197,10 +221,12 @@ class Fleet:
         zone: ZoneConfig | None = None,
         ids: tuple[str, str] = (BASE_ID, DUMMY_ID),
         connect: list[str] | None = None,
+        expect: tuple[str, ...] = (),
     ) -> None:
         """Start the dummy, then the base station, and wait for both. A corridor starts each
         zone's pair this way: that ``zone`` (of the fleet's config file), their ``ids`` (base,
-        dummy) and their zone's router (``connect``)."""
+        dummy) and their zone's router (``connect``). ``expect``: the vehicles the base waits
+        for (up to its start grace) and reports as absent if they never check in."""
         zone = zone or self.zone
         base_id, dummy_id = ids
         dummy_key = self.provisioner.issue(dummy_id, "dummy")
@@ -213,6 +239,8 @@ class Fleet:
         which = ("--zone", zone.zone) if zone.corridor else ()
         base_args = ["base", *self._common(base_key, connect), "--config", str(self.config_path), *which,
                      "--dummy-id", dummy_id, "--period", str(self.period_s), "--min-members", str(min_members),
+                     *(("--expect", ",".join(expect)) if expect else ()),
+                     *(("--start-grace", repr(self.start_grace_s)) if self.start_grace_s is not None else ()),
                      *extra_base_args, *self._transcript(base_id)]  # fmt: skip
         self._spawn(base_id, base_args).wait_ready(READY_TIMEOUT_S)
         self.started_counts["base"] += 1
@@ -264,7 +292,12 @@ class Fleet:
     def start_vehicles(self, vehicles: list[tuple[str, str]]) -> None:
         """Start all at once (they boot in parallel), then wait for each ready line. A vehicle
         that dies first is an event (and restarted with ``restart_dead``), not an error."""
-        procs = [self.add_vehicle(v, m, wait=False) for v, m in vehicles]
+        procs = []
+        for v, m in vehicles:
+            procs.append(self.add_vehicle(v, m, wait=False))
+            if v in self.kill_at_birth:
+                procs[-1].kill()
+                self.event(v, "killed at birth (--kill-at-birth)")
         with console.status(f"starting {len(procs)} vehicle processes") as status:
             for i, proc in enumerate(procs, 1):
                 try:
@@ -336,6 +369,13 @@ class Fleet:
         """One fleet.json round record."""
         assert view.report is not None
         rep = view.report
+        if self.never_checked_in is None and type(rep["r"]) is int and rep["r"] >= 0:
+            absent = rep.get("absent", [])
+            well_formed = type(absent) is list and all(type(a) is str for a in absent)
+            self.never_checked_in = sorted(absent) if well_formed else []
+            if self.never_checked_in:
+                self.event(BASE_ID, f"rounds started without {len(self.never_checked_in)} vehicles that never "
+                           f"checked in: {', '.join(self.never_checked_in)}")  # fmt: skip
         members = list(rep["members"])
         advised, agree, latency = view.adopted()
         # an aborted round (or one whose advice never came) ends at the base station's report
@@ -472,8 +512,14 @@ def run(args: argparse.Namespace) -> int:
     vehicles = zone.vehicle_ids()
     timeout = args.timeout or (120.0 + args.rounds * (period + zone.round.timeout_s))
     t0 = time.monotonic()
+    if not args.start_grace >= 0:
+        raise ConfigError(f"--start-grace: must be >= 0, got {args.start_grace}")
+    unknown = sorted(set(args.kill_at_birth) - {v for v, _ in vehicles})
+    if unknown:
+        raise ConfigError(f"--kill-at-birth: {unknown[0]} is not a vehicle of {args.config}")
     fleet = Fleet(zone, args.config, connect, args.out, period, args.log_level, transcripts=args.transcripts,
-                  restart_dead=args.restart_dead, v2v_loss=args.v2v_loss, start_method=args.start)  # fmt: skip
+                  restart_dead=args.restart_dead, v2v_loss=args.v2v_loss, start_method=args.start,
+                  start_grace_s=args.start_grace, kill_at_birth=frozenset(args.kill_at_birth))  # fmt: skip
     start_s: float | None = None
     failure = ""
     records: list[dict[str, Any]] = []
@@ -485,7 +531,7 @@ def run(args: argparse.Namespace) -> int:
             rt = NodeRuntime(session, zone.zone, fleet.observer_keys(), log)
             observer = Observer(rt, BASE_ID)
             try:
-                fleet.start_services(min_members=len(vehicles))
+                fleet.start_services(min_members=len(vehicles), expect=tuple(v for v, _ in vehicles))
                 fleet.start_vehicles(vehicles)
                 start_s = time.monotonic() - t0
                 console.print(
@@ -517,6 +563,7 @@ def run(args: argparse.Namespace) -> int:
         "observer_rejected": dict(observer.rejected), "wall_s": time.monotonic() - t0,
         "rejected": dict(sorted(rejected.items())), "rejected_by_node": by_node, "alive_at_end": alive,
         "events": fleet.events, "restarts": dict(fleet.restarts), "error": failure or None,
+        "never_checked_in": fleet.never_checked_in or [],
         "v2v": {"loss": args.v2v_loss, **fleet.traffic()},
         "start_s": start_s, "start": {"method": args.start, "forked": fleet.starter.forked,
                                       "spawned": fleet.starter.spawned},

@@ -36,6 +36,11 @@ CERT_RETRY_PASS_S = 0.25
 CERT_MISSES = 5
 """Fetches of a token holder's certificate before it is given up (0.25 + 0.5 + 1 + 2 s of back-off:
 a vehicle slow to answer on a loaded machine is still found)."""
+START_GRACE_S = 5.0
+"""Default ``--start-grace``: how long after the newest first check-in (or the start) a base still
+short of ``--min-members`` waits before it runs rounds with the members present. Each first join
+restarts it, so a fleet still booting on a loaded machine is waited for; a vehicle that died before
+it checked in is not waited for for ever."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -45,7 +50,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--zone", default=None, help="which zone of a corridor file (configs/corridor.toml) this is")
     parser.add_argument("--dummy-id", default=DEFAULT_DUMMY, help="id of the dummy vehicle node (default dummy)")
     parser.add_argument("--period", type=float, default=None, help="seconds between rounds (default: config)")
-    parser.add_argument("--min-members", type=int, default=1, help="members needed before the first round")
+    parser.add_argument("--min-members", type=int, default=None,
+                        help="members needed before the first round (default: the --expect ids, else 1)")  # fmt: skip
+    parser.add_argument(
+        "--expect",
+        action="append",
+        default=[],
+        metavar="ID[,ID...]",
+        help="a vehicle this zone expects (repeatable, or comma-separated): the first round waits for them "
+        "(up to --start-grace) and reports those that never checked in as 'absent'",
+    )
+    parser.add_argument(
+        "--start-grace",
+        type=float,
+        default=START_GRACE_S,
+        metavar="S",
+        help="seconds without a new check-in after which a base short of --min-members starts rounds with "
+        f"the members present, the zone's policy permitting (default {START_GRACE_S:g})",
+    )
     parser.add_argument(
         "--checkin-timeout",
         type=float,
@@ -111,6 +133,14 @@ class BaseNode:
     share with, or too few members)."""
     refine_due: bool = False
     """A round was just decided and the zone refines: its refinement round goes next."""
+    expected: frozenset[str] = frozenset()
+    """The vehicles this zone expects (``--expect``): who never checked in is reported as absent."""
+    start_grace_s: float = START_GRACE_S
+    joined: set[str] = field(default_factory=set)
+    """Every id that was ever a member (only a first join restarts the start grace)."""
+    last_join: float = field(default_factory=time.monotonic)
+    """When the newest first join happened (at first: when the node started)."""
+    short_start_logged: bool = False
 
     def on_item(self, item: Item) -> None:
         if item.tag == "member":
@@ -170,6 +200,9 @@ class BaseNode:
             self.rt.count("role", f"member {node_id}: no valid vehicle certificate; not admitted (a {role} node)")
             return
         self.members.add(node_id)
+        if node_id not in self.joined:
+            self.joined.add(node_id)
+            self.last_join = time.monotonic()
         self.rt.log.info("member %s joined (%d members)", node_id, len(self.members))
         self._membership_changed()
 
@@ -239,14 +272,30 @@ class BaseNode:
                 self.step_pending = False
                 self._start_round(now)
             return 0.05
-        if not self.started and len(self.members) < self.min_members:
+        if not self.started and len(self.members) < self.min_members and not self._grace_passed(now):
             return 0.1
         if now >= self.next_round_at and self.members:
             self._start_round(now)
             return 0.02
         return max(self.next_round_at - now, 0.0)
 
+    def absent(self) -> list[str]:
+        """The expected vehicles that have never been members (none expected: none absent)."""
+        return sorted(self.expected - self.joined)
+
+    def _grace_passed(self, now: float) -> bool:
+        """Whether the start grace is over: ``start_grace_s`` since the newest first join (or
+        the start). Not latched: a first join after it restarts the wait (a fleet whose first
+        vehicle booted late is still waited for in full)."""
+        return now - self.last_join >= self.start_grace_s
+
     def _start_round(self, now: float) -> None:
+        if not self.started and len(self.members) < self.min_members and not self.short_start_logged:
+            self.short_start_logged = True
+            self.rt.log.warning(
+                "start grace of %.1f s over with %d of %d members: starting rounds; never checked in: %s",
+                self.start_grace_s, len(self.members), self.min_members, ", ".join(self.absent()) or "(none known)",
+            )  # fmt: skip
         present = self.round_members()
         rid = self.machine.next_round_id
         # Only rounds the vehicles' policy accepts: members without a vehicle to share with sit
@@ -375,7 +424,7 @@ class BaseNode:
             "aggregate_bytes": self.timing.aggregate_bytes, "control_bytes": self.timing.control_bytes,
             "min_coalition": min(self.timing.coalitions.values(), default=0), "sat_out": self.sat_out,
             "exposed_to_base": sorted(v for v, n in self.timing.coalitions.items() if n <= 1),
-            "refines": refines,
+            "refines": refines, "absent": self.absent(),
         }  # fmt: skip
         self.rt.publish_report(topics.report(self.rt.zone), "report", body)
         if status != "empty":  # empty steps come every period while nobody is in the zone
@@ -396,6 +445,11 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(f"--key: {args.key} is a {keys.role} key, not a base key")
         if args.period is not None and not args.period > 0:
             raise ConfigError(f"--period: must be > 0, got {args.period}")
+        if not args.start_grace >= 0:
+            raise ConfigError(f"--start-grace: must be >= 0, got {args.start_grace}")
+        bad = [i for arg in args.expect for i in arg.split(",") if i and not valid_id(i)]
+        if bad:
+            raise ConfigError(f"--expect: not a node id: {codec.show(bad[0])}")
         config = zconfig.build_config(zconfig.options_from_args(args, mode="client"))
         with lifecycle.open_session(config) as session:
             rt = NodeRuntime(session, zone.zone, keys, log)
@@ -404,9 +458,12 @@ def run(args: argparse.Namespace) -> int:
             # refuse stale rounds, accept its first announce.
             first = max(1, time.time_ns() // 1_000_000)
             machine = BaseStationMachine(keys.identity.node_id, zone.round, dummy_id=args.dummy_id, first_round=first)
+            expected = frozenset(i for arg in args.expect for i in arg.split(",") if i)
+            min_members = args.min_members if args.min_members is not None else max(1, len(expected))
             node = BaseNode(
-                rt, machine, zone, args.period or zone.period_s, args.min_members, args.dummy_id,
-                schedule=args.schedule, checkin_timeout_s=args.checkin_timeout,
+                rt, machine, zone, args.period or zone.period_s, min_members, args.dummy_id,
+                schedule=args.schedule, checkin_timeout_s=args.checkin_timeout, expected=expected,
+                start_grace_s=args.start_grace,
             )  # fmt: skip
             rt.subscribe(topics.aggregate(zone.zone), "aggregate")
             rt.subscribe(topics.graph(zone.zone), "graph")

@@ -472,3 +472,33 @@ def test_a_second_fleet_with_the_same_ids_in_the_same_zone_ends_with_an_exit_cod
     assert refused > 0, report["rejected_by_node"]
     assert first.returncode is None, first.stderr_tail()  # the first fleet is untouched
     assert harness.live_pids_mentioning(str(second_out)) == []
+
+
+@pytest.mark.timeout(150)
+def test_vehicles_killed_at_birth_are_named_and_the_rest_get_their_rounds(
+    procs: ProcSet, run: FleetRun, router: Router
+) -> None:
+    """Issue 20's "a vehicle that dies before it checks in stops a static fleet for good": two
+    of the six are SIGKILLed the moment their processes exist and nobody restarts them. The base
+    station, which expects all six, starts rounds with the four present once its start grace
+    has passed without a new check-in, and names the two in its reports; the launcher records
+    them in fleet.json (``never_checked_in`` and an event)."""
+    out = run.out
+    killed = ("R011-1", "R018-1")
+    cli = procs.spawn(cli_argv("fleet", "--config", str(CASE1), "--connect", router.endpoint, "--rounds", "5",
+                               "--period", "0.1", "--out", str(out), "--start-grace", "2", "--timeout", "60",
+                               *(a for k in killed for a in ("--kill-at-birth", k))), "fleet-cli")  # fmt: skip
+    assert cli.wait(120.0) == 0, cli.stderr_tail()
+    assert harness.live_pids_mentioning(str(out)) == []
+    report = json.loads((out / "fleet.json").read_text())
+    assert report["never_checked_in"] == sorted(killed)
+    events = [(e["node"], e["what"]) for e in report["events"]]
+    for k in killed:
+        assert (k, "killed at birth (--kill-at-birth)") in events, events
+    assert any(node == "base" and "never checked in: R011-1, R018-1" in what for node, what in events), events
+    remaining = [v for v in CASE1_IDS if v not in killed]
+    ok = [r for r in report["rounds"] if r["status"] == "ok"]
+    assert len(ok) >= 5 and all(r["members"] == remaining for r in ok), [r["members"] for r in ok]
+    assert all(close(r["advised_speed_kmh"], r["oracle_speed_kmh"]) for r in ok)
+    assert not close(harness.oracle_kmh(remaining, MODELS, GRID), harness.oracle_kmh(CASE1_IDS, MODELS, GRID))
+    assert log_lines(out, "base", "start grace of 2.0 s over with 4 of 6 members"), "the base says who never came"
