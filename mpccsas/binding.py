@@ -33,7 +33,7 @@ NO_DIGEST = b"\0" * DIGEST_BYTES
 """The digest of a payload that answers no announce (none so far: every sealed kind does)."""
 
 SEAL_KINDS = frozenset({"share", "aggregate", "advice", "groupkey", "nack"})
-SIGN_KINDS = frozenset({"announce", "result", "abort", "advice", "report", "graph", "positions"})
+SIGN_KINDS = frozenset({"announce", "result", "abort", "advice", "report", "graph", "positions", "checkin"})
 MAC_KINDS = frozenset({"seat", "result", "abort"})
 
 
@@ -73,6 +73,12 @@ def _field(text: str) -> bytes:
     if not 0 < len(raw) < 256:
         raise ValueError("binding fields are 1..255 ASCII bytes")
     return bytes((len(raw),)) + raw
+
+
+def encode_field(text: str) -> bytes:
+    """``text`` as a length-prefixed header field (u8 length, ASCII bytes): how a signed body
+    names ids unambiguously (checkin.py). Raises ValueError outside 1..255 ASCII bytes."""
+    return _field(text)
 
 
 def split(plaintext: bytes) -> tuple[Binding, bytes]:

@@ -36,6 +36,8 @@ FRAME_LIMITS: dict[str, int] = {
     "advice": 4 * _KIB,
     # certificates (mpccsas/certs.py: id, role, 32-byte key, 64-byte signature)
     "cert": 1 * _KIB,
+    # check-in (mpccsas/checkin.py): a 32-byte nonce in the query, a 64-byte signature in the reply
+    "checkin": 256,
 }
 """Largest accepted frame, in bytes, by key kind."""
 

@@ -30,7 +30,7 @@ from typing import Any
 
 import zenoh
 
-from mpccsas import certs, codec
+from mpccsas import certs, checkin, codec
 from mpccsas.auth import KeyDirectory, Keyring
 from mpccsas.errors import AuthError, CodecError, ConfigError, MpccsasError
 from mpccsas.messages import Abort, Aggregate, Announce, GroupKey, Message, Nack, Result, Seat, Share, valid_id
@@ -168,9 +168,38 @@ class NodeRuntime:
         key = topics.cert(self.zone if zone is None else zone, self.keys.identity.node_id)
         self._held.append(self.session.declare_queryable(key, on_query))
 
-    def declare_member_token(self) -> None:
-        token = self.session.liveliness().declare_token(topics.member(self.zone, self.keys.identity.node_id))
-        self._held.append(token)
+    def declare_member_token(self, base_id: str) -> None:
+        """Check in with ``base_id``: answer its check-in challenges (mpccsas/checkin.py) on
+        ``checkin/<id>``, then declare our member token (after the queryable: whoever sees the
+        token can challenge us at once)."""
+        me, keyring, cap = self.keys.identity.node_id, self.keyring, limits.FRAME_LIMITS["checkin"]
+
+        def on_query(query: zenoh.Query) -> None:
+            # Signing and replying on zenoh's thread, as serve_certificate replies: no put/get.
+            payload = query.payload
+            nonce = payload.to_bytes() if payload is not None and len(payload) <= cap else b""
+            if len(nonce) == checkin.NONCE_BYTES:
+                query.reply(query.key_expr, checkin.answer(keyring, base_id, nonce))
+
+        self._held.append(self.session.declare_queryable(topics.checkin(self.zone, me), on_query))
+        self._held.append(self.session.liveliness().declare_token(topics.member(self.zone, me)))
+
+    def challenge(self, node_id: str, nonce: bytes, timeout: float = checkin.CHALLENGE_TIMEOUT_S) -> None:
+        """Send ``nonce`` to ``node_id``'s check-in queryable in the background; each answer
+        (within the ``checkin`` frame limit) comes back through :meth:`next_item` as an item
+        tagged ``checkin`` whose key is ``node_id`` (whom we asked, not what a reply claims)."""
+        inbox, cap = self.inbox, limits.FRAME_LIMITS["checkin"]
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            ok = reply.ok
+            if ok is not None and len(ok.payload) <= cap:
+                inbox.put_control(Item("checkin", node_id, ok.payload.to_bytes(), time.time()))
+
+        try:
+            self.session.get(topics.checkin(self.zone, node_id), on_reply, payload=nonce, timeout=timeout,
+                             consolidation=zenoh.ConsolidationMode.NONE)  # fmt: skip
+        except zenoh.ZError as exc:  # ids are validated first: this is not the peer's doing
+            self.log.error("check-in challenge of %s failed: %s", node_id, exc)
 
     # ---------------------------------------------------------------- keys
     def knows(self, node_id: str) -> bool:

@@ -11,6 +11,8 @@
     mpccsas/<zone>/aggregate           vehicle -> base   Aggregate (sealed to the base station)
     mpccsas/<zone>/member/<id>         liveliness token of a vehicle that opted in
     mpccsas/<zone>/cert/<id>           queryable: the node's CA-signed certificate
+    mpccsas/<zone>/checkin/<id>        queryable: a member's answer to the base's check-in challenge
+                                       (the query carries a nonce; the reply is the member's signature)
     mpccsas/<zone>/advice/<id>/<to>    vehicle -> its car's driver (bridge/launcher): the adopted
                                        speed, sealed to <to>
     mpccsas/<zone>/report              base -> observers: one record per finished round
@@ -65,6 +67,10 @@ def member(zone: str, node_id: str = "*") -> str:
 
 def cert(zone: str, node_id: str = "*") -> str:
     return f"{PREFIX}/{zone}/cert/{node_id}"
+
+
+def checkin(zone: str, node_id: str = "*") -> str:
+    return f"{PREFIX}/{zone}/checkin/{node_id}"
 
 
 def advice(zone: str, node_id: str = "*", recipient: str = "*") -> str:

@@ -1,7 +1,9 @@
 """`mpccsas base`: a zone's base station node.
 
 Membership comes from liveliness tokens (``mpccsas/<zone>/member/*``): a vehicle whose token
-appears (and whose certificate verifies) joins the next round; one whose token disappears
+appears, whose certificate verifies and who answers a fresh check-in challenge with that
+certificate's key (mpccsas/checkin.py: anyone can declare a token and serve a public
+certificate) joins the next round; one whose token disappears
 mid-round makes the round abort and re-run without it. Rounds run every ``period_s`` and at once
 after a membership change; each carries the graph snapshot it uses. After every round the base
 publishes a signed report on ``mpccsas/<zone>/report``.
@@ -10,12 +12,14 @@ publishes a signed report on ``mpccsas/<zone>/report``.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mpccsas import codec
+from mpccsas import checkin, codec
 from mpccsas.basestation import BaseStationMachine
+from mpccsas.checkin import CheckIns, Verdict
 from mpccsas.errors import ConfigError, MpccsasError
 from mpccsas.events import Accepted, Decided, Output, RoundFailed
 from mpccsas.graph import Digraph
@@ -105,6 +109,8 @@ class BaseNode:
     period_s: float
     min_members: int
     dummy_id: str
+    checkins: CheckIns
+    """Open check-in challenges: a certified token holder is seated only once it answers one."""
     members: set[str] = field(default_factory=set)
     tokens: set[str] = field(default_factory=set)
     """Ids whose member token is present (members once their vehicle certificate is in)."""
@@ -163,6 +169,8 @@ class BaseNode:
                 )  # fmt: skip
         elif item.tag == "graph":
             self._on_graph(item)
+        elif item.tag == "checkin":
+            self._on_checkin(item.key, item.payload)
 
     def _on_member(self, node_id: str, *, joined: bool) -> None:
         if not valid_id(node_id):
@@ -180,6 +188,7 @@ class BaseNode:
             return
         self.tokens.discard(node_id)
         self.cert_misses.pop(node_id, None)
+        self.checkins.forget(node_id)
         if node_id not in self.members:
             return  # a token we never admitted went away: membership did not change
         self.members.discard(node_id)
@@ -189,7 +198,8 @@ class BaseNode:
         self._membership_changed()
 
     def _admit(self, node_id: str, role: str) -> None:
-        """A certificate came in: a token holder with a vehicle certificate becomes a member."""
+        """A certificate came in: a token holder with a vehicle certificate is challenged to
+        prove its key (:meth:`_on_checkin` seats it)."""
         self.pending.discard(node_id)
         self.cert_misses.pop(node_id, None)
         if node_id not in self.tokens or node_id in self.members:
@@ -199,6 +209,29 @@ class BaseNode:
         if role != "vehicle":
             self.rt.count("role", f"member {node_id}: no valid vehicle certificate; not admitted (a {role} node)")
             return
+        self._challenge(node_id, time.monotonic())
+
+    def _challenge(self, node_id: str, now: float) -> None:
+        """Send a fresh nonce to the token holder, unless a challenge is open or backing off."""
+        nonce = os.urandom(checkin.NONCE_BYTES)  # unpredictable: an answer cannot be prepared
+        if self.checkins.start(node_id, nonce, now):
+            self.rt.challenge(node_id, nonce)
+
+    def _on_checkin(self, node_id: str, signature: bytes) -> None:
+        """An answer to our challenge of ``node_id``: seated if it verifies, else counted."""
+        if node_id not in self.tokens or node_id in self.members or not self.rt.knows(node_id):
+            return  # its token or its key went meanwhile: nothing to seat
+        verdict = self.checkins.answer(node_id, signature)
+        if verdict is Verdict.INVALID:
+            self.rt.count("auth", f"member {node_id}: the check-in answer is not its key's signature of our nonce")
+        elif verdict is Verdict.ADMIT:
+            self._seat(node_id)
+
+    def _expire_checkins(self, now: float) -> None:
+        for node_id in self.checkins.expire(now):
+            self.rt.count("unknown_sender", f"member {node_id}: no valid answer to the check-in challenge")
+
+    def _seat(self, node_id: str) -> None:
         self.members.add(node_id)
         if node_id not in self.joined:
             self.joined.add(node_id)
@@ -224,6 +257,10 @@ class BaseNode:
         waiting = [i for i in self.tokens if i not in self.members and not self.rt.knows(i)
                    and self.cert_misses.get(i, 0) < CERT_MISSES]  # fmt: skip
         self.rt.request_keys(waiting[:MAX_PENDING])
+        # Certified token holders whose challenge went unanswered: asked again after the
+        # back-off (CheckIns counts the misses and gives an id up after checkin.MAX_MISSES).
+        for node_id in [i for i in self.tokens if i not in self.members and self.rt.roles.get(i) == "vehicle"]:
+            self._challenge(node_id, now)
 
     def _membership_changed(self) -> None:
         if self.schedule == "period":
@@ -257,6 +294,7 @@ class BaseNode:
     def on_tick(self) -> float:
         now = time.monotonic()
         self._emit(self.machine.tick(now))
+        self._expire_checkins(now)
         self._retry_uncertified(now)
         if self.machine.in_progress():
             return 0.02
@@ -461,7 +499,7 @@ def run(args: argparse.Namespace) -> int:
             expected = frozenset(i for arg in args.expect for i in arg.split(",") if i)
             min_members = args.min_members if args.min_members is not None else max(1, len(expected))
             node = BaseNode(
-                rt, machine, zone, args.period or zone.period_s, min_members, args.dummy_id,
+                rt, machine, zone, args.period or zone.period_s, min_members, args.dummy_id, CheckIns(rt.keyring),
                 schedule=args.schedule, checkin_timeout_s=args.checkin_timeout, expected=expected,
                 start_grace_s=args.start_grace,
             )  # fmt: skip

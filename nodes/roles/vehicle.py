@@ -426,7 +426,7 @@ def _zone_session(
             rt.request_keys(missing)
         if role == "vehicle":
             # After the certificate queryable: whoever sees the token can fetch our key.
-            rt.declare_member_token()
+            rt.declare_member_token(args.base_id)
         if first:
             lifecycle.ready(role, id=node.me, zone=args.zone)
         else:
