@@ -36,8 +36,8 @@ import zenoh
 
 from nodes import cli
 from nodes.launch import keys_cmd
+from nodes.net import acl, topics, zconfig
 from nodes.net import keys as keyfiles
-from nodes.net import topics, zconfig
 from nodes.net.zone_config import load as load_zone
 from tests.integration.conftest import Router, start_router
 from tests.integration.netns import netns_lab
@@ -523,6 +523,9 @@ def test_acl_config_restricts_round_control_to_the_base_station() -> None:
     assert "anyone" in covering(topics.member("zone-0", "v1"), "liveliness_token", "ingress")
     assert "anyone" in covering(topics.cert("zone-0", "v1"), "declare_queryable", "ingress")
     assert "anyone" in covering(topics.cert("zone-0", "v1"), "query", "ingress")
+    # The check-in challenge: the base queries a member's queryable, which replies.
+    for message in ("declare_queryable", "query", "reply"):
+        assert "anyone" in covering(topics.checkin("zone-0", "v1"), message, "ingress"), message
     assert "anyone" in covering(f"{topics.zone_root('zone-0')}/**", "declare_subscriber", "ingress")
 
 
@@ -720,6 +723,35 @@ def test_without_the_acl_the_same_forgery_gets_through(procs: ProcSet, certs: Pa
         (topics.result("zone-0"), "forged"),
         (topics.report("zone-0"), "sentinel"),
     ]
+
+
+@pytest.mark.timeout(150)
+def test_behind_the_member_acl_a_client_declares_only_its_own_member_token(
+    procs: ProcSet, certs: Path, tmp_path: Path
+) -> None:
+    """nodes/net/acl.py binds member/<id> to the client whose certificate's CN is <id>: vehicle
+    R004-1 declares R005-1's member token (the ghost member's first step) and its own; a watcher
+    sees only its own. The control: on router-acl.json5 as shipped, the same squat is seen."""
+    bound = tmp_path / "router-members.json5"
+    bound.write_text(json.dumps(acl.router_config(ROUTER_ACL, ["R004-1", "R005-1"])))
+    zone = "zone-0"
+    for config, squat_seen in ((bound, False), (ROUTER_ACL, True)):
+        router = start_tls_router(procs, config, certs)
+        watch = procs.spawn(zprobe("watch", topics.member(zone), *tls_client(router, certs, "observer")), "watch")
+        watch.wait_ready(READY_S)
+        squat = procs.spawn(zprobe("sub", f"{topics.zone_root(zone)}/none", "--token", topics.member(zone, "R005-1"),
+                                   *tls_client(router, certs, "R004-1")), "squatter")  # fmt: skip
+        squat.wait_ready(READY_S)
+        if squat_seen:
+            assert watch.wait_event("alive", EVENT_S)["key"] == topics.member(zone, "R005-1")
+        own = procs.spawn(zprobe("sub", f"{topics.zone_root(zone)}/none", "--token", topics.member(zone, "R004-1"),
+                                 *tls_client(router, certs, "R004-1")), "owner")  # fmt: skip
+        own.wait_ready(READY_S)
+        # The squatter declared first (it was ready before the owner started): had the router
+        # let its token through, the watcher would have seen it before the owner's.
+        assert watch.wait_event("alive", EVENT_S)["key"] == topics.member(zone, "R004-1")
+        for proc in (own, squat, watch, router.proc):
+            proc.stop()
 
 
 ZONE_TOML = """

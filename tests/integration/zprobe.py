@@ -14,6 +14,8 @@ through :mod:`nodes.net.zconfig`. Run as ``python -m tests.integration.zprobe AC
   matching T exists, print the ready line, put each payload in order (congestion control BLOCK,
   one session, one link: the router receives them in this order), print ``EVENT sent`` for each,
   then exit 0.
+- ``watch KEY``: subscribe to liveliness under KEY (with history), print the ready line, then one
+  ``EVENT {"event": "alive" | "gone", "key": ...}`` line per change, until stopped.
 
 Like the nodes, the probe exits 3 when it cannot reach the router (a TLS handshake the router
 refuses ends the same way) and 2 on a configuration error.
@@ -64,6 +66,11 @@ def _run(args: argparse.Namespace) -> int:
                 text = payload.decode("utf-8", errors="replace")  # node payloads are msgpack
                 _emit("sample", key=key, payload=text, size=len(payload))
             del subs, token  # unreachable; keeps the declarations referenced for the loop's life
+        if args.action == "watch":
+            changes = session.liveliness().declare_subscriber(args.key, zenoh.handlers.FifoChannel(1024), history=True)
+            ready("zprobe-watch", key=args.key)
+            for change in changes:
+                _emit("alive" if change.kind == zenoh.SampleKind.PUT else "gone", key=str(change.key_expr))
         puts = [item.partition("=") for item in args.puts]
         if any(not sep or not key for key, sep, _ in puts):
             print(f"zprobe pub: each put is KEY=PAYLOAD, got {args.puts}", file=sys.stderr)
@@ -87,10 +94,12 @@ def build_parser() -> argparse.ArgumentParser:
     sub = actions.add_parser("sub", help="print every sample on the KEYs")
     sub.add_argument("keys", nargs="+", metavar="KEY")
     sub.add_argument("--token", help="liveliness token to declare once subscribed")
+    watch = actions.add_parser("watch", help="print liveliness changes under KEY")
+    watch.add_argument("key")
     pub = actions.add_parser("pub", help="put each KEY=PAYLOAD in order, then exit")
     pub.add_argument("puts", nargs="+", metavar="KEY=PAYLOAD")
     pub.add_argument("--wait-token", help="first wait for a liveliness token matching this")
-    for p in (sub, pub):
+    for p in (sub, watch, pub):
         zconfig.add_zenoh_arguments(p, listen=False, default_connect=[zconfig.DEFAULT_ROUTER_ENDPOINT])
     return parser
 
