@@ -1,7 +1,9 @@
 """`mpccsas base`: a zone's base station node.
 
 Membership comes from liveliness tokens (``mpccsas/<zone>/member/*``): a vehicle whose token
-appears (and whose certificate verifies) joins the next round; one whose token disappears
+appears, whose certificate verifies and who answers a fresh check-in challenge with that
+certificate's key (mpccsas/checkin.py: anyone can declare a token and serve a public
+certificate) joins the next round; one whose token disappears
 mid-round makes the round abort and re-run without it. Rounds run every ``period_s`` and at once
 after a membership change; each carries the graph snapshot it uses. After every round the base
 publishes a signed report on ``mpccsas/<zone>/report``.
@@ -10,12 +12,14 @@ publishes a signed report on ``mpccsas/<zone>/report``.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mpccsas import codec
+from mpccsas import checkin, codec
 from mpccsas.basestation import BaseStationMachine
+from mpccsas.checkin import CheckIns, Verdict
 from mpccsas.errors import ConfigError, MpccsasError
 from mpccsas.events import Accepted, Decided, Output, RoundFailed
 from mpccsas.graph import Digraph
@@ -36,6 +40,11 @@ CERT_RETRY_PASS_S = 0.25
 CERT_MISSES = 5
 """Fetches of a token holder's certificate before it is given up (0.25 + 0.5 + 1 + 2 s of back-off:
 a vehicle slow to answer on a loaded machine is still found)."""
+START_GRACE_S = 5.0
+"""Default ``--start-grace``: how long after the newest first check-in (or the start) a base still
+short of ``--min-members`` waits before it runs rounds with the members present. Each first join
+restarts it, so a fleet still booting on a loaded machine is waited for; a vehicle that died before
+it checked in is not waited for for ever."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -45,7 +54,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--zone", default=None, help="which zone of a corridor file (configs/corridor.toml) this is")
     parser.add_argument("--dummy-id", default=DEFAULT_DUMMY, help="id of the dummy vehicle node (default dummy)")
     parser.add_argument("--period", type=float, default=None, help="seconds between rounds (default: config)")
-    parser.add_argument("--min-members", type=int, default=1, help="members needed before the first round")
+    parser.add_argument("--min-members", type=int, default=None,
+                        help="members needed before the first round (default: the --expect ids, else 1)")  # fmt: skip
+    parser.add_argument(
+        "--expect",
+        action="append",
+        default=[],
+        metavar="ID[,ID...]",
+        help="a vehicle this zone expects (repeatable, or comma-separated): the first round waits for them "
+        "(up to --start-grace) and reports those that never checked in as 'absent'",
+    )
+    parser.add_argument(
+        "--start-grace",
+        type=float,
+        default=START_GRACE_S,
+        metavar="S",
+        help="seconds without a new check-in after which a base short of --min-members starts rounds with "
+        f"the members present, the zone's policy permitting (default {START_GRACE_S:g})",
+    )
     parser.add_argument(
         "--checkin-timeout",
         type=float,
@@ -83,6 +109,8 @@ class BaseNode:
     period_s: float
     min_members: int
     dummy_id: str
+    checkins: CheckIns
+    """Open check-in challenges: a certified token holder is seated only once it answers one."""
     members: set[str] = field(default_factory=set)
     tokens: set[str] = field(default_factory=set)
     """Ids whose member token is present (members once their vehicle certificate is in)."""
@@ -114,6 +142,14 @@ class BaseNode:
     sit_out_next: set[str] = field(default_factory=set)
     """Members that sat the last round out by their policy (they told us): the re-run goes
     without them, the round after with them again."""
+    expected: frozenset[str] = frozenset()
+    """The vehicles this zone expects (``--expect``): who never checked in is reported as absent."""
+    start_grace_s: float = START_GRACE_S
+    joined: set[str] = field(default_factory=set)
+    """Every id that was ever a member (only a first join restarts the start grace)."""
+    last_join: float = field(default_factory=time.monotonic)
+    """When the newest first join happened (at first: when the node started)."""
+    short_start_logged: bool = False
 
     def on_item(self, item: Item) -> None:
         if item.tag == "member":
@@ -136,6 +172,8 @@ class BaseNode:
                 )  # fmt: skip
         elif item.tag == "graph":
             self._on_graph(item)
+        elif item.tag == "checkin":
+            self._on_checkin(item.key, item.payload)
 
     def _on_member(self, node_id: str, *, joined: bool) -> None:
         if not valid_id(node_id):
@@ -153,6 +191,7 @@ class BaseNode:
             return
         self.tokens.discard(node_id)
         self.cert_misses.pop(node_id, None)
+        self.checkins.forget(node_id)
         if node_id not in self.members:
             return  # a token we never admitted went away: membership did not change
         self.members.discard(node_id)
@@ -162,7 +201,8 @@ class BaseNode:
         self._membership_changed()
 
     def _admit(self, node_id: str, role: str) -> None:
-        """A certificate came in: a token holder with a vehicle certificate becomes a member."""
+        """A certificate came in: a token holder with a vehicle certificate is challenged to
+        prove its key (:meth:`_on_checkin` seats it)."""
         self.pending.discard(node_id)
         self.cert_misses.pop(node_id, None)
         if node_id not in self.tokens or node_id in self.members:
@@ -172,7 +212,33 @@ class BaseNode:
         if role != "vehicle":
             self.rt.count("role", f"member {node_id}: no valid vehicle certificate; not admitted (a {role} node)")
             return
+        self._challenge(node_id, time.monotonic())
+
+    def _challenge(self, node_id: str, now: float) -> None:
+        """Send a fresh nonce to the token holder, unless a challenge is open or backing off."""
+        nonce = os.urandom(checkin.NONCE_BYTES)  # unpredictable: an answer cannot be prepared
+        if self.checkins.start(node_id, nonce, now):
+            self.rt.challenge(node_id, nonce)
+
+    def _on_checkin(self, node_id: str, signature: bytes) -> None:
+        """An answer to our challenge of ``node_id``: seated if it verifies, else counted."""
+        if node_id not in self.tokens or node_id in self.members or not self.rt.knows(node_id):
+            return  # its token or its key went meanwhile: nothing to seat
+        verdict = self.checkins.answer(node_id, signature)
+        if verdict is Verdict.INVALID:
+            self.rt.count("auth", f"member {node_id}: the check-in answer is not its key's signature of our nonce")
+        elif verdict is Verdict.ADMIT:
+            self._seat(node_id)
+
+    def _expire_checkins(self, now: float) -> None:
+        for node_id in self.checkins.expire(now):
+            self.rt.count("unknown_sender", f"member {node_id}: no valid answer to the check-in challenge")
+
+    def _seat(self, node_id: str) -> None:
         self.members.add(node_id)
+        if node_id not in self.joined:
+            self.joined.add(node_id)
+            self.last_join = time.monotonic()
         self.rt.log.info("member %s joined (%d members)", node_id, len(self.members))
         self._membership_changed()
 
@@ -194,6 +260,10 @@ class BaseNode:
         waiting = [i for i in self.tokens if i not in self.members and not self.rt.knows(i)
                    and self.cert_misses.get(i, 0) < CERT_MISSES]  # fmt: skip
         self.rt.request_keys(waiting[:MAX_PENDING])
+        # Certified token holders whose challenge went unanswered: asked again after the
+        # back-off (CheckIns counts the misses and gives an id up after checkin.MAX_MISSES).
+        for node_id in [i for i in self.tokens if i not in self.members and self.rt.roles.get(i) == "vehicle"]:
+            self._challenge(node_id, now)
 
     def _membership_changed(self) -> None:
         if self.schedule == "period":
@@ -227,6 +297,7 @@ class BaseNode:
     def on_tick(self) -> float:
         now = time.monotonic()
         self._emit(self.machine.tick(now))
+        self._expire_checkins(now)
         self._retry_uncertified(now)
         if self.machine.in_progress():
             return 0.02
@@ -242,14 +313,30 @@ class BaseNode:
                 self.step_pending = False
                 self._start_round(now)
             return 0.05
-        if not self.started and len(self.members) < self.min_members:
+        if not self.started and len(self.members) < self.min_members and not self._grace_passed(now):
             return 0.1
         if now >= self.next_round_at and self.members:
             self._start_round(now)
             return 0.02
         return max(self.next_round_at - now, 0.0)
 
+    def absent(self) -> list[str]:
+        """The expected vehicles that have never been members (none expected: none absent)."""
+        return sorted(self.expected - self.joined)
+
+    def _grace_passed(self, now: float) -> bool:
+        """Whether the start grace is over: ``start_grace_s`` since the newest first join (or
+        the start). Not latched: a first join after it restarts the wait (a fleet whose first
+        vehicle booted late is still waited for in full)."""
+        return now - self.last_join >= self.start_grace_s
+
     def _start_round(self, now: float) -> None:
+        if not self.started and len(self.members) < self.min_members and not self.short_start_logged:
+            self.short_start_logged = True
+            self.rt.log.warning(
+                "start grace of %.1f s over with %d of %d members: starting rounds; never checked in: %s",
+                self.start_grace_s, len(self.members), self.min_members, ", ".join(self.absent()) or "(none known)",
+            )  # fmt: skip
         present = self.round_members()
         self.sit_out_next = set()
         rid = self.machine.next_round_id
@@ -380,7 +467,7 @@ class BaseNode:
             "aggregate_bytes": self.timing.aggregate_bytes, "control_bytes": self.timing.control_bytes,
             "min_coalition": min(self.timing.coalitions.values(), default=0), "sat_out": self.sat_out,
             "exposed_to_base": sorted(v for v, n in self.timing.coalitions.items() if n <= 1),
-            "refines": refines,
+            "refines": refines, "absent": self.absent(),
         }  # fmt: skip
         self.rt.publish_report(topics.report(self.rt.zone), "report", body)
         if status != "empty":  # empty steps come every period while nobody is in the zone
@@ -401,6 +488,11 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(f"--key: {args.key} is a {keys.role} key, not a base key")
         if args.period is not None and not args.period > 0:
             raise ConfigError(f"--period: must be > 0, got {args.period}")
+        if not args.start_grace >= 0:
+            raise ConfigError(f"--start-grace: must be >= 0, got {args.start_grace}")
+        bad = [i for arg in args.expect for i in arg.split(",") if i and not valid_id(i)]
+        if bad:
+            raise ConfigError(f"--expect: not a node id: {codec.show(bad[0])}")
         config = zconfig.build_config(zconfig.options_from_args(args, mode="client"))
         with lifecycle.open_session(config) as session:
             rt = NodeRuntime(session, zone.zone, keys, log)
@@ -410,9 +502,12 @@ def run(args: argparse.Namespace) -> int:
             first = max(1, time.time_ns() // 1_000_000)
             machine = BaseStationMachine(keys.identity.node_id, zone.round, dummy_id=args.dummy_id, first_round=first,
                                          sealer=rt.keyring)  # fmt: skip
+            expected = frozenset(i for arg in args.expect for i in arg.split(",") if i)
+            min_members = args.min_members if args.min_members is not None else max(1, len(expected))
             node = BaseNode(
-                rt, machine, zone, args.period or zone.period_s, args.min_members, args.dummy_id,
-                schedule=args.schedule, checkin_timeout_s=args.checkin_timeout,
+                rt, machine, zone, args.period or zone.period_s, min_members, args.dummy_id, CheckIns(rt.keyring),
+                schedule=args.schedule, checkin_timeout_s=args.checkin_timeout, expected=expected,
+                start_grace_s=args.start_grace,
             )  # fmt: skip
             rt.subscribe(topics.aggregate(zone.zone), "aggregate")
             # Members' notices (mpccsas/notice.py): sealed nacks to us.
