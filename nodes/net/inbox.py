@@ -22,7 +22,10 @@ from collections import Counter, deque
 from dataclasses import dataclass
 
 DATA_MAX = 4096
-DATA_MAX_BYTES = 64 * 1024 * 1024
+DATA_MAX_BYTES = 16 * 1024 * 1024
+"""Bytes the data lane holds (four of the largest frames; one frame always fits). Back-pressure
+keeps the rest in the router, not in this process: at 64 MiB a flood of share-sized frames from
+fresh ids grew a vehicle by ~130 MiB with parking already within its budget, at 16 MiB by ~85."""
 CONTROL_MAX = 8192
 BLOCK_S = 5.0
 

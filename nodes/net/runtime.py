@@ -9,13 +9,18 @@ Any bytes on any key: a frame is either accepted or counted as rejected by reaso
 (:attr:`NodeRuntime.rejected`), and the loop goes on. An exception that escapes a handler is a
 bug: :func:`run_loop` logs it with the frame's digest, counts it as ``internal`` and goes on.
 
-Certificates: a frame from a sender whose key we lack is parked (bounded) and the certificate is
-fetched in the background, rate-limited, the first valid reply winning (a squatting queryable on
-``cert/<id>`` that never answers, or answers junk, cannot hold the fetch up while the real node
-answers); parked frames are released once the key is in (a named peer's survive fetches that
+Certificates: a frame from a sender whose key we lack is parked (bounded in frames per sender,
+senders and bytes: :data:`PARK_MAX_BYTES` over all) and the certificate is fetched in the
+background, rate-limited, the first valid reply winning (a squatting queryable on ``cert/<id>``
+that never answers, or answers junk, cannot hold the fetch up while the real node answers);
+parked frames are released once the key is in (a named peer's survive fetches that
 miss for :data:`PARK_HOLD_S`). Only :meth:`NodeRuntime.ensure_keys` waits, and only as long as its caller
 says (vehicles start the fetches for the peers a verified announce names without waiting, and
 hold the announce until they are in; a launcher waits at most :data:`CERT_FETCH_TIMEOUT_S`).
+Frames on keys whose senders are known in advance (a vehicle's seat: only its base station) are
+never parked for anyone else (:meth:`NodeRuntime.only_from`), and a sample whose key expression
+is not concrete (a put on ``seat/*`` reaches every ``seat/<id>`` subscriber) is dropped in the
+callback (``wildcard_key``).
 """
 
 from __future__ import annotations
@@ -53,6 +58,11 @@ MAX_CERT_REPLIES = 64
 """Replies examined per fetch (each costs a signature check); a squatter's flood stops there."""
 PARK_SENDERS = 256
 PARK_PER_SENDER = 8
+PARK_MAX_BYTES = 4 * 1024 * 1024
+"""Payload bytes parked at once over every sender. Frames from fresh ids cost nothing to make,
+so without it 256 senders x 8 frames of a share's limit held 170 MB (of a seat's, 8 GiB). Over
+it the oldest sender's frames go first (counted ``park_full``), strangers' before those of peers
+a verified announce named; a stranger's frame that would evict only named peers is refused."""
 PARK_HOLD_S = 2.5
 """How long the parked frames of a sender that :meth:`NodeRuntime.ensure_keys` was asked for (a
 peer a verified announce names) survive fetches of its certificate that miss; then they are
@@ -120,6 +130,9 @@ class NodeRuntime:
         self._tokens, self._tokens_at = float(FETCH_BURST), time.monotonic()
         self._parked_checked = 0.0
         self._parked: OrderedDict[str, list[Item]] = OrderedDict()
+        self._parked_bytes = 0
+        self._parked_peak = 0  # the most bytes parked at once (stats: the budget held)
+        self._only_from: dict[str, Callable[[str, str], bool]] = {}
         self._expected: dict[str, float] = {}  # id a verified message named -> keep its frames until
 
     @property
@@ -134,15 +147,28 @@ class NodeRuntime:
         and dropped in the callback."""
         inbox, counters = self.inbox, self.counters
         cap = limits.FRAME_LIMITS.get(kind or tag, limits.ZENOH_MAX_MESSAGE_BYTES)
+        concrete = "*" not in key
 
         def on_sample(sample: zenoh.Sample) -> None:
             if len(sample.payload) > cap:
                 counters.add("oversize")
                 return
+            got = str(sample.key_expr)
+            # The sample carries the publisher's key expression: a put on ``seat/*`` matches every
+            # vehicle's ``seat/<id>``, so one frame would cost a whole zone a decode (and a park).
+            if "*" in got or (concrete and got != key):
+                counters.add("wildcard_key")
+                return
             kind_ = "delete" if sample.kind == zenoh.SampleKind.DELETE else "put"
-            inbox.put_data(Item(tag, str(sample.key_expr), sample.payload.to_bytes(), time.time(), kind_))
+            inbox.put_data(Item(tag, got, sample.payload.to_bytes(), time.time(), kind_))
 
         self._held.append(self.session.declare_subscriber(key, on_sample))
+
+    def only_from(self, tag: str, allowed: Callable[[str, str], bool]) -> None:
+        """Frames tagged ``tag`` come only from senders known in advance: one whose key we lack is
+        parked only if ``allowed(key, sender)`` holds, else refused at once (``unknown_sender``,
+        no certificate fetch). A vehicle's seat key: its base station alone."""
+        self._only_from[tag] = allowed
 
     def watch_members(self, tag: str = "member") -> None:
         """Liveliness of vehicles in the zone, including those present before we started."""
@@ -228,7 +254,7 @@ class NodeRuntime:
                     # A peer a verified announce named keeps its frames through the first misses
                     # (a loaded node can answer later than one fetch); a stranger's go at once.
                     self._expected.pop(node_id, None)
-                    for item in self._parked.pop(node_id, []):
+                    for item in self._unpark(node_id):
                         self.count("unknown_sender", f"{item.tag} from {node_id}: no valid certificate", item.payload)
                 if self.on_missing is not None:
                     self.on_missing(node_id)
@@ -285,7 +311,7 @@ class NodeRuntime:
         del self._inflight[node_id]
         self._replies.pop(node_id, None)
         self.roles[node_id] = cert.role
-        parked = self._parked.pop(node_id, [])
+        parked = self._unpark(node_id)
         self._expected.pop(node_id, None)
         if parked:
             self.inbox.release(parked)
@@ -311,19 +337,50 @@ class NodeRuntime:
         self.roles.pop(node_id, None)
 
     def _park(self, sender: str, item: Item) -> None:
-        """Hold a frame from a sender whose key we lack until the key comes (bounded: the
-        oldest sender's frames go first)."""
+        """Hold a frame from a sender whose key we lack until the key comes, within
+        :data:`PARK_SENDERS`, :data:`PARK_PER_SENDER` and :data:`PARK_MAX_BYTES` (see there
+        for who goes first); a frame on a key with known senders (:meth:`only_from`) from anyone
+        else is refused, not parked."""
+        allowed = self._only_from.get(item.tag)
+        if allowed is not None and not allowed(item.key, sender):
+            self.count("unknown_sender", f"{item.tag} from {sender}: not a sender of {item.key}", item.payload)
+            return
         held = self._parked.get(sender)
-        if held is None:
-            if len(self._parked) >= PARK_SENDERS:
-                _, dropped = self._parked.popitem(last=False)
-                self.counters.add("unknown_sender", len(dropped))
-            held = self._parked[sender] = []
-        if len(held) >= PARK_PER_SENDER:
+        if held is not None and len(held) >= PARK_PER_SENDER:
             self.counters.add("unknown_sender")
             return
-        held.append(item)
+        size = len(item.payload)
+        if not self._room_to_park(sender, size):
+            self.count("park_full", f"{item.tag} from {sender}: {self._parked_bytes} B parked", item.payload)
+            return
+        self._parked.setdefault(sender, []).append(item)
+        self._parked_bytes += size
+        self._parked_peak = max(self._parked_peak, self._parked_bytes)
         self.request_keys([sender])
+
+    def _room_to_park(self, sender: str, size: int) -> bool:
+        """Make room for ``size`` more bytes from ``sender`` by dropping other senders' frames,
+        oldest first, strangers' before named peers' (a stranger never evicts a named peer)."""
+        if size > PARK_MAX_BYTES:
+            return False
+        stranger = sender not in self._expected
+        while self._parked_bytes + size > PARK_MAX_BYTES or (
+            sender not in self._parked and len(self._parked) >= PARK_SENDERS
+        ):
+            others = [s for s in self._parked if s != sender]
+            victim = next((s for s in others if s not in self._expected), None)
+            if victim is None and not stranger:
+                victim = next(iter(others), None)
+            if victim is None:
+                return False
+            self.counters.add("park_full", len(self._unpark(victim)))
+        return True
+
+    def _unpark(self, sender: str) -> list[Item]:
+        """Take ``sender``'s parked frames out (to release or to drop them)."""
+        items = self._parked.pop(sender, [])
+        self._parked_bytes -= sum(len(i.payload) for i in items)
+        return items
 
     # ---------------------------------------------------------------- frames
     def decode(self, item: Item) -> tuple[str, Message] | None:
@@ -445,7 +502,8 @@ class NodeRuntime:
 
     def stats(self) -> dict[str, Any]:
         return {"rejected": self.rejected, "traffic": self.traffic.snapshot(),
-                "known_keys": len(self.directory.snapshot()), "parked": len(self._parked)}  # fmt: skip
+                "known_keys": len(self.directory.snapshot()), "parked": len(self._parked),
+                "parked_bytes": self._parked_bytes, "parked_peak_bytes": self._parked_peak}  # fmt: skip
 
     # ---------------------------------------------------------------- sending
     def publish(self, key: str, data: bytes) -> None:

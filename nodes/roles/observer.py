@@ -74,6 +74,8 @@ class Observer:
         else:
             rt.subscribe(topics.report(rt.zone), "report")
             rt.subscribe(topics.advice(rt.zone, "*", rt.keys.identity.node_id), "advice")
+        # ``advice/<vehicle>/<us>`` is that vehicle's alone: nobody else's advice is parked.
+        rt.only_from("advice", lambda key, sender: sender == _advice_vehicle(key))
 
     @property
     def rejected(self) -> dict[str, int]:

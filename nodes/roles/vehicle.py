@@ -403,6 +403,9 @@ def _zone_session(
         rt.subscribe(topics.groupkey(args.zone, node.me), "groupkey")
         rt.subscribe(topics.nack(args.zone, node.me), "nack")
         rt.subscribe(topics.seat(args.zone, node.me), "seat")
+        # Only the base station puts on our seat key: nobody else's seat frame is worth parking
+        # (its key is asked for below; a seat that beats it waits for it).
+        rt.only_from("seat", lambda _key, sender: sender == args.base_id)
         node.v2v_loss = args.v2v_loss
         if truth is not None:
             node.radio = truth

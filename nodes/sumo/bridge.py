@@ -266,6 +266,11 @@ class Bridge:
             rec.advised_kmh = max(by_speed, key=lambda k: len(by_speed[k]))
 
 
+def _sender_is(expected: str) -> Callable[[str, str], bool]:
+    """A :meth:`NodeRuntime.only_from` rule: frames from ``expected`` alone."""
+    return lambda _key, sender: sender == expected
+
+
 def _summary(sim: HighwaySim) -> dict[str, Any]:
     records = [
         {"id": r.vehicle_id, "type": r.type_id, "class": r.emission_class, "co2_g": r.co2_g, "distance_m": r.distance_m,
@@ -406,6 +411,10 @@ def _advised(
             bridge.base_id = station_ids(zone_id)[0] if corridor else args.base_id
             rt.subscribe(topics.report(rt.zone), "report")
             rt.subscribe(topics.advice(rt.zone, "*", keys.identity.node_id), "advice")
+            # Known senders: a report only from the zone's base, an advice only from the vehicle
+            # its key names; anyone else's frames are refused, not parked.
+            rt.only_from("report", _sender_is(bridge.base_id))
+            rt.only_from("advice", lambda key, sender: sender == key.split("/")[-2])
             rt.serve_certificate()  # the base and the launcher verify our graphs and positions
             bridge.set_latest_graph = rt.serve_latest(topics.graph(rt.zone))
             rt.ensure_keys([bridge.base_id])
