@@ -43,6 +43,7 @@ from nodes.launch.demo import (
 from nodes.launch.fleet import OBSERVER_ID, Fleet
 from nodes.launch.procs import Proc, embedded_router
 from nodes.net import lifecycle, topics, zconfig
+from nodes.net.freshness import BridgeRuns, Verdict
 from nodes.net.output import console
 from nodes.net.runtime import Item, NodeRuntime
 from nodes.net.zone_config import ZoneConfig, station_ids
@@ -91,6 +92,8 @@ class CorridorLauncher:
     handovers_seen: int = 0
     """Zone changes of running cars in the bridge's positions: what the vehicles should do."""
     epoch: int = 0
+    runs: BridgeRuns = field(default_factory=BridgeRuns)
+    """The bridge run whose positions we follow (one bridge signs every zone's)."""
     sim_t: float = 0.0
     _pending: dict[int, dict[str, dict[str, str]]] = field(default_factory=dict)
 
@@ -99,6 +102,13 @@ class CorridorLauncher:
         body = link.rt.decode_bridge_report(item, "positions")
         if body is None:
             return
+        verdict = self.runs.check(body, time.time())
+        if verdict is Verdict.STALE:
+            link.rt.count("stale", "positions of an earlier bridge run")
+            return
+        if verdict is Verdict.NEW:
+            self.epoch = 0  # a new run's epochs start again
+            self._pending.clear()
         epoch = body["epoch"]
         if epoch <= self.epoch:
             return

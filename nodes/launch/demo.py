@@ -28,6 +28,7 @@ from nodes.launch.fleet import BASE_ID, DUMMY_ID, OBSERVER_ID, Fleet
 from nodes.launch.procs import Proc, embedded_router, spawn
 from nodes.launch.starter import METHODS
 from nodes.net import lifecycle, topics, zconfig
+from nodes.net.freshness import BridgeRuns, Verdict
 from nodes.net.output import console, write_json
 from nodes.net.runtime import Item, NodeRuntime
 from nodes.net.zone_config import load as load_zone
@@ -129,6 +130,8 @@ class Launcher:
         self.rt = rt
         self.running: set[str] = set()
         self.epoch = 0
+        self.runs = BridgeRuns()
+        """The bridge run whose positions start and stop vehicles (a replayed run's do not)."""
         self.sim_t = 0.0
         self.car_type: dict[str, str] = {}
         # Its own subscription: the observer only subscribes to reports and advice.
@@ -138,6 +141,12 @@ class Launcher:
         body = self.rt.decode_bridge_report(item, "positions")
         if body is None:
             return
+        verdict = self.runs.check(body, time.time())
+        if verdict is Verdict.STALE:
+            self.rt.count("stale", "positions of an earlier bridge run")
+            return
+        if verdict is Verdict.NEW:
+            self.epoch = 0  # a new run's epochs start again
         if body["epoch"] <= self.epoch:
             return
         participants: dict[str, str] = {v: t for v, t in body["participants"].items() if t in self.models}

@@ -21,6 +21,7 @@ from mpccsas.events import Accepted, Decided, Output, RoundFailed
 from mpccsas.graph import Digraph
 from mpccsas.messages import MESSAGE_TYPES, Abort, Announce, Result, valid_id
 from nodes.net import lifecycle, topics, transcript, zconfig
+from nodes.net.freshness import BridgeRuns, Verdict
 from nodes.net.keys import load
 from nodes.net.runtime import Item, NodeRuntime, run_loop
 from nodes.net.transcript import Transcript
@@ -94,6 +95,8 @@ class BaseNode:
     bridge_graph: dict[str, list[str]] | None = None
     bridge_members: set[str] | None = None
     bridge_epoch: int = 0
+    bridge_runs: BridgeRuns = field(default_factory=BridgeRuns)
+    """The bridge run whose epochs we follow (a replayed graph of an earlier run is stale)."""
     step_pending: bool = False
     step_since: float = 0.0
     checkin_timeout_s: float = 3.0
@@ -201,6 +204,14 @@ class BaseNode:
         body = self.rt.decode_bridge_report(item, "graph")
         if body is None:
             return
+        verdict = self.bridge_runs.check(body, time.time())
+        if verdict is Verdict.STALE:
+            # Epochs restart at 1 every run: one replayed graph of an earlier run, taken by its
+            # epoch, would make every genuine one stale and stop a lockstep zone.
+            self.rt.count("stale", f"graph of bridge run {codec.show(body.get('run'))}, not a fresh one")
+            return
+        if verdict is Verdict.NEW:
+            self.bridge_graph, self.bridge_epoch = None, 0  # a new run's epochs start again
         epoch = body["epoch"]
         if epoch <= self.bridge_epoch and self.bridge_graph is not None:
             self.rt.count("stale", f"graph: epoch {epoch} (have {self.bridge_epoch})")

@@ -10,17 +10,22 @@ router or a base station its launcher did not name.
 
 :class:`Placement` is the decision, with no I/O: it takes verified positions and says when to
 move. It moves only forward in the bridge's epochs: positions older than the ones that last
-placed the car (a late frame of the zone it just left) never move it back.
+placed the car (a late frame of the zone it just left) never move it back. Epochs restart with
+every bridge run, so positions are first checked to be of the run the car follows, or of a new,
+fresh run (:meth:`Placement.follow`, nodes/net/freshness.py): a replayed frame of an earlier run
+moves nobody.
 """
 
 from __future__ import annotations
 
 from collections.abc import Collection, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 from mpccsas.errors import ConfigError
 from mpccsas.messages import valid_id
 from nodes.net import zconfig
+from nodes.net.freshness import BridgeRuns, Verdict
 
 
 @dataclass(frozen=True, slots=True)
@@ -63,6 +68,16 @@ class Placement:
         self.current = current
         self.epoch = -1
         """The epoch of the positions that last placed us (in ``current``)."""
+        self.runs = BridgeRuns()
+        """The bridge run whose positions we follow (every zone's: one bridge signs them all)."""
+
+    def follow(self, body: dict[str, Any], now: float) -> bool:
+        """Whether verified positions ``body`` are of the run we follow, or of a new, fresh run
+        (then its epochs count from scratch); False: stale, the caller counts it and moves nowhere."""
+        verdict = self.runs.check(body, now)
+        if verdict is Verdict.NEW:
+            self.epoch = -1
+        return verdict is not Verdict.STALE
 
     def observe(self, zone: str, epoch: int, participants: Collection[str]) -> str | None:
         """Verified positions of ``zone`` at ``epoch``: the zone to move to now, or None.

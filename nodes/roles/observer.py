@@ -19,6 +19,7 @@ from mpccsas import codec
 from mpccsas.errors import MpccsasError
 from mpccsas.messages import Kind
 from nodes.net import topics
+from nodes.net.freshness import NewestRound
 from nodes.net.runtime import Item, NodeRuntime
 
 BYTE_CLASS = {Kind.SHARE: "shares", Kind.AGGREGATE: "aggregates", Kind.ANNOUNCE: "control",
@@ -67,6 +68,8 @@ class Observer:
         self.sniff = sniff
         self.last_announced = -1
         self.rounds: dict[int, RoundView] = {}
+        self.newest = NewestRound()
+        """The highest round of advice taken per vehicle: an older round's is refused."""
         # Vehicles seal their advice to us: they fetch our certificate.
         rt.serve_certificate()
         if sniff:
@@ -141,6 +144,9 @@ class Observer:
                     v.messages["aggregates"] = len(body["members"]) + (1 if body.get("dummy") else 0)
                     v.messages["control"] = 2 if body["status"] in ("ok", "aborted") else 0
             elif what == "advice" and sender == _advice_vehicle(item.key) and self.rt.roles.get(sender) == "vehicle":
+                if not self.newest.admit(sender, body["r"]):
+                    self.rt.count("stale_advice", f"advice of round {body['r']} from {sender}: it had a newer one")
+                    return
                 v = self.view(body["r"])
                 if sender not in v.advice and not self.sniff:
                     v.bytes["shares"] += _count(body, "share_bytes")

@@ -26,6 +26,7 @@ from mpccsas.policy import Policy
 from mpccsas.sharing import bytes_source
 from mpccsas.vehicle import ParticipantMachine, VehicleMachine
 from nodes.net import lifecycle, reports, topics, transcript, zconfig
+from nodes.net.freshness import BridgeRuns, Verdict
 from nodes.net.keys import NodeKeys, load
 from nodes.net.runtime import Item, NodeRuntime, run_loop
 from nodes.net.transcript import Transcript
@@ -138,6 +139,8 @@ class ParticipantNode:
         """A corridor vehicle's zones (``--route``): where the bridge's positions place its car."""
         self.move_to: str | None = None
         """The zone the bridge's positions just placed us in (the loop ends: a handover)."""
+        self.graph_runs = BridgeRuns()
+        """The bridge run whose radio graphs we take (a replay of an earlier run's is stale)."""
         rt.on_admitted = self._on_admitted
 
     def _lost(self, item: Item) -> bool:
@@ -224,11 +227,17 @@ class ParticipantNode:
         body = self.rt.decode_bridge_report(item, "positions", zone)
         if body is None:
             return
+        if not self.placement.follow(body, time.time()):
+            self.rt.count("stale", f"positions of {zone} from bridge run {codec.show(body.get('run'))}: not fresh")
+            return
         self.move_to = self.placement.observe(zone, body["epoch"], body["participants"])
 
     def _on_graph(self, item: Item) -> None:
         body = self.rt.decode_bridge_report(item, "graph")
         if body is None or self.radio is None:
+            return
+        if self.graph_runs.check(body, time.time()) is Verdict.STALE:
+            self.rt.count("stale", f"graph of bridge run {codec.show(body.get('run'))}, not a fresh one")
             return
         self.radio.add(body["epoch"], body["out"])
         per = body.get("per", {})

@@ -37,6 +37,7 @@ import numpy as np
 from mpccsas.errors import ConfigError
 from mpccsas.v2v import packet_error_rates, v2v_graph, zone_members
 from nodes.net import lifecycle, reports, topics, zconfig
+from nodes.net.freshness import NewestRound, new_run_id
 from nodes.net.keys import load
 from nodes.net.output import write_json
 from nodes.net.runtime import Item, NodeRuntime
@@ -129,6 +130,10 @@ class Bridge:
     co2_g: float = 0.0
     distance_m: float = 0.0
     """CO2 emitted and distance driven inside this zone, by every car (SUMO's rates)."""
+    run: str = ""
+    """This start's run id (nodes/net/freshness.py), in every graph and positions it signs."""
+    newest: NewestRound = field(default_factory=NewestRound)
+    """The highest round of advice applied per car: an older round's advice is refused."""
 
     @property
     def stretch(self) -> tuple[float, float]:
@@ -195,10 +200,13 @@ class Bridge:
         # in a corridor only those past the previous zone (the rest are that zone's).
         participants = {v: t for v, t, x in zip(state.ids, state.type_ids, state.x_m, strict=True)
                         if flags.get(v) and start <= x < cov_end}  # fmt: skip
+        # run and ts: receivers tell this run's epochs from a replay of an earlier run's.
+        fresh = {"run": self.run, "ts": time.time()}
         positions = {"epoch": epoch, "t": state.time_s, "participants": participants,
-                     "x": dict(zip(state.ids, state.x_m.tolist(), strict=True))}  # fmt: skip
+                     "x": dict(zip(state.ids, state.x_m.tolist(), strict=True)), **fresh}  # fmt: skip
         self.rt.publish_report(topics.positions(self.rt.zone), "positions", positions)
-        body = {"epoch": epoch, "t": state.time_s, "members": zone, "out": {k: list(v) for k, v in graph.items()}}
+        body = {"epoch": epoch, "t": state.time_s, "members": zone, "out": {k: list(v) for k, v in graph.items()},
+                **fresh}  # fmt: skip
         if self.per:
             body["per"] = self.per  # the emulated radio's loss per edge (vehicles drop frames by it)
         data = reports.pack(self.rt.keys.identity, "graph", self.rt.zone, body)
@@ -234,6 +242,9 @@ class Bridge:
         if item.tag == "report" and sender == self.base_id and role == "base":
             self.reports[body["epoch"]] = body
         elif item.tag == "advice" and sender == item.key.split("/")[-2] and role == "vehicle":
+            if not self.newest.admit(sender, body["r"]):
+                self.rt.count("stale_advice", f"advice of round {body['r']} from {sender}: it had a newer one")
+                return
             self.advice[sender] = (body["r"], body["speed"])
         else:
             self.rt.count("role", f"{item.tag} from {sender}, a {role} node, on {item.key}")
@@ -403,8 +414,10 @@ def _advised(
     config = zconfig.build_config(zconfig.options_from_args(args, mode="client"))
     timeline: list[StepRecord] = []
     snapshot: dict[str, Any] | None = None
+    run = new_run_id()  # one per start, every zone's
     with lifecycle.open_session(config) as session:
         for zone_id, bridge in zones:
+            bridge.run = run
             # One runtime per zone on the one session: each zone's keys, signatures and seals.
             rt = NodeRuntime(session, zone_id, keys, log)
             bridge.rt = rt

@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 from nodes.net import lifecycle, reports, topics, zconfig
+from nodes.net.freshness import new_run_id
 from nodes.net.keys import NodeKeys, load
 from nodes.net.runtime import NodeRuntime
 from nodes.roles.observer import Observer
@@ -60,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _loop(rts: dict[str, NodeRuntime], observers: dict[str, Observer], zones: list[str], platoon: list[str],
           intruder: NodeKeys, period: float) -> None:  # fmt: skip
-    here, epoch, next_put = zones[0], 0, 0.0
+    here, epoch, next_put, run = zones[0], 0, 0.0, new_run_id()
     seen: set[tuple[str, int, str]] = set()
     while True:
         now = time.monotonic()
@@ -69,7 +70,7 @@ def _loop(rts: dict[str, NodeRuntime], observers: dict[str, Observer], zones: li
             next_put = now + period
             for z, rt in rts.items():
                 cars = {v: "car" for v in platoon} if z == here else {}
-                body = {"epoch": epoch, "t": float(epoch), "participants": cars}
+                body = {"epoch": epoch, "t": float(epoch), "participants": cars, "run": run, "ts": time.time()}
                 rt.publish_report(topics.positions(z), "positions", body)
         if select.select([sys.stdin], [], [], 0.0)[0]:
             line = sys.stdin.readline()
@@ -80,7 +81,8 @@ def _loop(rts: dict[str, NodeRuntime], observers: dict[str, Observer], zones: li
                 here = zone
                 lifecycle.event("moved", zone=zone, epoch=epoch + 1)
             elif command == "forge" and zone in rts:
-                body = {"epoch": epoch + 1000, "t": 0.0, "participants": {v: "car" for v in platoon}}
+                body = {"epoch": epoch + 1000, "t": 0.0, "participants": {v: "car" for v in platoon}, "run": run,
+                        "ts": time.time()}  # fmt: skip
                 key, other = topics.positions(zone), next(z for z in zones if z != zone)
                 rts[zone].publish(key, reports.pack(intruder.identity, "positions", zone, body))
                 rts[zone].publish(key, reports.pack(rts[zone].keys.identity, "positions", other, body))
