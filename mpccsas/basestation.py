@@ -186,6 +186,12 @@ class BaseStationMachine:
     def next_round_id(self) -> int:
         return self._next_round
 
+    def skip_to(self, round_id: int) -> None:
+        """Let the next round id be at least ``round_id`` (ids still increase strictly): the
+        shell passes its clock in ms, so ids stay near the clock that vehicles with no announce
+        yet check them against (mpccsas.vehicle.FRESH_ROUND_MS)."""
+        self._next_round = max(self._next_round, round_id)
+
     def in_progress(self) -> bool:
         return self._round is not None and self._round.phase is Phase.COLLECTING
 

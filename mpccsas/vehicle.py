@@ -72,10 +72,18 @@ MAX_RESENDS = 8
 """Resends a member owes one peer per round: a peer that nacks more is rejected, so a
 misbehaving member cannot make another flood the radio."""
 MAX_ROUNDS_AHEAD = 2**20
-"""How far past the last announced round an early share may be (ids come from the base
-station's clock in ms, so a restarted base jumps ahead by its downtime); before any announce,
-any round. The buffer is bounded and every early share is opened first, so only genuine peers
-fill it."""
+"""How far past the last announced round an early seat may be (ids come from the base
+station's clock in ms, so a restarted base jumps ahead by its downtime)."""
+EARLY_AHEAD_MS = 5_000
+"""How far past the last announced round an early share or key may be: a peer is at most a
+round or two ahead of us, and round ids are the base's clock in ms."""
+MAX_EARLY_ROUNDS_PER_SENDER = 4
+"""Rounds one sender may hold early shares or keys for: every early share is opened first, so
+only a genuine member fills the buffer, but one member must not squat everyone's slots."""
+FRESH_ROUND_MS = 10_000
+"""With no announce yet, a round id more than this below or ahead of the shell's clock hint
+(``clock_ms``) is refused: a fresh machine (a restart, each corridor zone) must not adopt a
+replayed old round."""
 
 
 def round_mask(announce: Announce, group_key: bytes | None) -> masks.Mask:
@@ -180,7 +188,17 @@ class _Round:
 class ParticipantMachine:
     """Shared machinery of vehicles and the dummy: round tracking, buffering, aggregation."""
 
-    def __init__(self, node_id: str, base_id: str, sealer: Sealer, *, resend_s: float | None = None) -> None:
+    def __init__(
+        self,
+        node_id: str,
+        base_id: str,
+        sealer: Sealer,
+        *,
+        resend_s: float | None = None,
+        clock_ms: Callable[[], int] | None = None,
+    ) -> None:
+        """``clock_ms``: the shell's wall clock in ms (round ids are the base's); until the
+        first announce only round ids within FRESH_ROUND_MS of it are taken (None: any)."""
         if resend_s is not None and not resend_s > 0:
             raise ValueError(f"resend_s must be > 0, got {resend_s}")
         self.node_id = node_id
@@ -191,6 +209,7 @@ class ParticipantMachine:
         self.transcript = False
         """When set, every accepted message also yields an :class:`Accepted` event."""
         self._sealer = sealer
+        self._clock_ms = clock_ms
         self._round: _Round | None = None
         self._last_round_id = -1
         self._buffer: dict[tuple[int, str, str], Share | GroupKey] = {}
@@ -295,7 +314,7 @@ class ParticipantMachine:
             if a == current.announce:
                 return []
             raise self._error("conflicting announce for the current round", a)
-        if a.round_id <= self._last_round_id:
+        if a.round_id <= self._last_round_id or self._far_from_clock(a.round_id):
             raise self._error("stale announce", a)
         if a.base != self.base_id:
             raise self._error(f"announce names base {a.base!r}", a)
@@ -353,6 +372,8 @@ class ParticipantMachine:
             raise self._error("seat for another node", seat, self.base_id)
         if self._last_round_id >= 0 and seat.round_id > self._last_round_id + MAX_ROUNDS_AHEAD:
             raise self._error("seat for a round too far ahead", seat, self.base_id)
+        if self._far_from_clock(seat.round_id):
+            raise self._error("seat for a round far from this node's clock", seat, self.base_id)
         held = self._early_seats.setdefault(seat.round_id, [])
         if seat not in held:
             if len(held) >= MAX_EARLY_SEATS or len(self._early_seats) > MAX_EARLY_SEATS:
@@ -488,8 +509,10 @@ class ParticipantMachine:
         if isinstance(s, Nack):
             raise self._error("nack for a round not announced", s)
         what = kind_of(s).value
-        if self._last_round_id >= 0 and s.round_id > self._last_round_id + MAX_ROUNDS_AHEAD:
+        if self._last_round_id >= 0 and s.round_id > self._last_round_id + EARLY_AHEAD_MS:
             raise self._error(f"{what} for a round too far ahead", s)
+        if self._far_from_clock(s.round_id):
+            raise self._error(f"{what} for a round far from this node's clock", s)
         if s.recipient != self.node_id:
             raise self._error(f"{what} addressed to another node", s)
         # Open it now: a forged share must not take the (round, sender) slot of the real one.
@@ -505,8 +528,18 @@ class ParticipantMachine:
             raise self._error("second, different early share from the same sender", s)
         if len(self._buffer) >= MAX_BUFFERED:
             raise self._error("early-share buffer full", s)
+        rounds = {k[0] for k in self._buffer if k[1] == s.sender}
+        if s.round_id not in rounds and len(rounds) >= MAX_EARLY_ROUNDS_PER_SENDER:
+            raise self._error("early-share buffer full for this sender", s)
         self._buffer[key] = s
         return []
+
+    def _far_from_clock(self, round_id: int) -> bool:
+        """Before any announce: whether ``round_id`` lies more than FRESH_ROUND_MS from the
+        shell's clock hint (False without one, and once an announce set the stale line)."""
+        if self._last_round_id >= 0 or self._clock_ms is None:
+            return False
+        return abs(round_id - self._clock_ms()) > FRESH_ROUND_MS
 
     def _share_binding(self, s: Share | GroupKey | Nack, digest: bytes) -> Binding:
         return Binding(kind_of(s).value, self._sealer.zone, s.round_id, s.sender, self.node_id, digest)
@@ -616,8 +649,9 @@ class VehicleMachine(ParticipantMachine):
         policy: Policy | None = None,
         resend_s: float | None = None,
         pure_cost: bool = True,
+        clock_ms: Callable[[], int] | None = None,
     ) -> None:
-        super().__init__(node_id, base_id, sealer, resend_s=resend_s)
+        super().__init__(node_id, base_id, sealer, resend_s=resend_s, clock_ms=clock_ms)
         self._cost = cost
         self._draw = draw
         self._real_rng = real_rng

@@ -259,6 +259,9 @@ class BaseNode:
 
     def _start_round(self, now: float) -> None:
         present = self.round_members()
+        # Round ids follow the clock (ms), not only the count of rounds: a vehicle with no
+        # announce yet takes only ids near its own clock.
+        self.machine.skip_to(time.time_ns() // 1_000_000)
         rid = self.machine.next_round_id
         # Only rounds the vehicles' policy accepts: members without a vehicle to share with sit
         # out, and too small a group gets no round (its members would be exposed).

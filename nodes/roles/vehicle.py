@@ -456,6 +456,10 @@ def _zone_session(
     return node
 
 
+def _clock_ms() -> int:
+    return time.time_ns() // 1_000_000
+
+
 def run(args: argparse.Namespace) -> int:
     model = resolve_model(args.model)
     zone = load_zone(args.config, args.zone) if args.config is not None else None
@@ -475,7 +479,9 @@ def run(args: argparse.Namespace) -> int:
         here = load_zone(a.config, a.zone) if a.config is not None else None
         check = truth.check if truth is not None else (graph_check(here.graph, me) if here is not None else None)
         policy = Policy() if here is None else here.vehicle_policy(check)
-        return VehicleMachine(me, a.base_id, model, rt.keyring, draw, policy=policy)
+        # The wall clock as a hint: round ids are the base's clock in ms, and a machine with no
+        # announce yet (a restart, every corridor zone) must not take a replayed old round.
+        return VehicleMachine(me, a.base_id, model, rt.keyring, draw, policy=policy, clock_ms=_clock_ms)
 
     # The bridge topology's truth is the bridge's signed radio graph, a fresh one in every zone
     # (a zone's graph says nothing about the next); the vehicle's id is its key's.
