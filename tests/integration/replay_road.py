@@ -29,7 +29,7 @@ from pathlib import Path
 
 import zenoh
 
-from nodes.net import lifecycle, reports, topics, zconfig
+from nodes.net import lifecycle, topics, zconfig
 from nodes.net.freshness import new_run_id
 from nodes.net.keys import load
 from nodes.net.runtime import NodeRuntime
@@ -88,8 +88,8 @@ def _loop(session: zenoh.Session, rts: dict[str, NodeRuntime], observer: Observe
                 cars = {v: "car" for v in platoon} if z == first else {}
                 rt.publish_report(topics.positions(z), "positions",
                                   {"epoch": epoch, "t": float(epoch), "participants": cars, **fresh})  # fmt: skip
-            rts[first].publish_report(topics.graph(first), "graph",
-                                      {"epoch": epoch, "t": float(epoch), "members": platoon, "out": radio, **fresh})  # fmt: skip
+            graph = {"epoch": epoch, "t": float(epoch), "members": platoon, "out": radio, **fresh}
+            rts[first].publish_report(topics.graph(first), "graph", graph)
         if select.select([sys.stdin], [], [], 0.0)[0]:
             line = sys.stdin.readline()
             if not line:

@@ -90,33 +90,16 @@ def test_replayed_reports_of_an_earlier_run_and_old_advice_change_nothing(
     base = procs.spawn(python_argv("nodes.cli", "base", "--config", str(config), "--zone", ZONES[0], "--key",
                                    key(base_id), "--dummy-id", dummy_id, "--min-members", "3", "--schedule", "step",
                                    *local), base_id)  # fmt: skip
-    road = procs.spawn(python_argv("tests.integration.replay_road", "--connect", router.endpoint, "--key", key("bridge"),
-                                   "--zones", ",".join(ZONES), "--vehicles", ",".join(PLATOON)), "road", stdin=True)  # fmt: skip
+    road_argv = python_argv("tests.integration.replay_road", "--connect", router.endpoint, "--key", key("bridge"),
+                            "--zones", ",".join(ZONES), "--vehicles", ",".join(PLATOON))  # fmt: skip
+    road = procs.spawn(road_argv, "road", stdin=True)
     routes = [arg for z in ZONES for arg in ("--route", f"{z}={station_ids(z)[0]}@{router.endpoint}")]
-    vehicles = {
-        vid: procs.spawn(
-            python_argv(
-                "nodes.cli",
-                "vehicle",
-                "--key",
-                key(vid),
-                "--zone",
-                ZONES[0],
-                "--base-id",
-                base_id,
-                "--model",
-                model,
-                "--config",
-                str(config),
-                "--advice-to",
-                "bridge",
-                *routes,
-                *local,
-            ),
-            vid,
-        )  # fmt: skip
-        for vid, model in PLATOON.items()
-    }
+    vehicles = {}
+    for vid, model in PLATOON.items():
+        argv = python_argv("nodes.cli", "vehicle", "--key", key(vid), "--zone", ZONES[0], "--base-id", base_id,
+                           "--model", model, "--config", str(config), "--advice-to", "bridge",
+                           *routes, *local)  # fmt: skip
+        vehicles[vid] = procs.spawn(argv, vid)
     for proc in [base, road, *vehicles.values()]:
         proc.wait_ready(READY_S)
 
