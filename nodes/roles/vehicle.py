@@ -26,6 +26,7 @@ from mpccsas.policy import Policy
 from mpccsas.sharing import bytes_source
 from mpccsas.vehicle import ParticipantMachine, VehicleMachine
 from nodes.net import lifecycle, reports, topics, transcript, zconfig
+from nodes.net.freshness import BridgeRuns, Verdict
 from nodes.net.keys import NodeKeys, load
 from nodes.net.runtime import Item, NodeRuntime, run_loop
 from nodes.net.transcript import Transcript
@@ -138,6 +139,8 @@ class ParticipantNode:
         """A corridor vehicle's zones (``--route``): where the bridge's positions place its car."""
         self.move_to: str | None = None
         """The zone the bridge's positions just placed us in (the loop ends: a handover)."""
+        self.graph_runs = BridgeRuns()
+        """The bridge run whose radio graphs we take (a replay of an earlier run's is stale)."""
         rt.on_admitted = self._on_admitted
 
     def _lost(self, item: Item) -> bool:
@@ -224,11 +227,17 @@ class ParticipantNode:
         body = self.rt.decode_bridge_report(item, "positions", zone)
         if body is None:
             return
+        if not self.placement.follow(body, time.time()):
+            self.rt.count("stale", f"positions of {zone} from bridge run {codec.show(body.get('run'))}: not fresh")
+            return
         self.move_to = self.placement.observe(zone, body["epoch"], body["participants"])
 
     def _on_graph(self, item: Item) -> None:
         body = self.rt.decode_bridge_report(item, "graph")
         if body is None or self.radio is None:
+            return
+        if self.graph_runs.check(body, time.time()) is Verdict.STALE:
+            self.rt.count("stale", f"graph of bridge run {codec.show(body.get('run'))}, not a fresh one")
             return
         self.radio.add(body["epoch"], body["out"])
         per = body.get("per", {})
@@ -403,6 +412,9 @@ def _zone_session(
         rt.subscribe(topics.groupkey(args.zone, node.me), "groupkey")
         rt.subscribe(topics.nack(args.zone, node.me), "nack")
         rt.subscribe(topics.seat(args.zone, node.me), "seat")
+        # Only the base station puts on our seat key: nobody else's seat frame is worth parking
+        # (its key is asked for below; a seat that beats it waits for it).
+        rt.only_from("seat", lambda _key, sender: sender == args.base_id)
         node.v2v_loss = args.v2v_loss
         if truth is not None:
             node.radio = truth
@@ -444,6 +456,10 @@ def _zone_session(
     return node
 
 
+def _clock_ms() -> int:
+    return time.time_ns() // 1_000_000
+
+
 def run(args: argparse.Namespace) -> int:
     model = resolve_model(args.model)
     zone = load_zone(args.config, args.zone) if args.config is not None else None
@@ -465,7 +481,9 @@ def run(args: argparse.Namespace) -> int:
         # Every id a seat names is checked against the certificates this node verified itself.
         roles = rt.roles.get
         policy = Policy(role_of=roles) if here is None else here.vehicle_policy(check, roles)
-        return VehicleMachine(me, a.base_id, model, rt.keyring, draw, policy=policy)
+        # The wall clock as a hint: round ids are the base's clock in ms, and a machine with no
+        # announce yet (a restart, every corridor zone) must not take a replayed old round.
+        return VehicleMachine(me, a.base_id, model, rt.keyring, draw, policy=policy, clock_ms=_clock_ms)
 
     # The bridge topology's truth is the bridge's signed radio graph, a fresh one in every zone
     # (a zone's graph says nothing about the next); the vehicle's id is its key's.
