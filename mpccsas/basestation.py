@@ -212,7 +212,9 @@ class BaseStationMachine:
         """When :meth:`tick` aborts the round in progress (None: no round in progress)."""
         return self._round.deadline if self._round is not None and self.in_progress() else None
 
-    def start_round(self, members: Iterable[str], graph: Digraph, now: float, *, epoch: int = 0) -> list[Output]:
+    def start_round(
+        self, members: Iterable[str], graph: Digraph, now: float, *, epoch: int = 0, left_out: Iterable[str] = ()
+    ) -> list[Output]:
         """Announce a round over ``members`` using ``graph`` (restricted to the members).
 
         Sinks are attached to the dummy; without a dummy a sink is a LocalProtocolError, since
@@ -222,7 +224,7 @@ class BaseStationMachine:
         if not names:
             raise LocalProtocolError("a round needs at least one member", round_id=None, sender=None,
                                      phase=self.phase.value)  # fmt: skip
-        return self._open(names, graph, now, epoch, None)
+        return self._open(names, graph, now, epoch, None, tuple(sorted(set(left_out))))
 
     def refinable(self) -> bool:
         """Whether :meth:`start_refinement` may follow now: the zone refines, and the last round
@@ -231,7 +233,9 @@ class BaseStationMachine:
         return (self.params.refine is not None and r is not None and r.phase is Phase.DONE
                 and r.announce.refines is None and not r.member_gone)  # fmt: skip
 
-    def start_refinement(self, graph: Digraph, now: float, *, epoch: int = 0) -> list[Output]:
+    def start_refinement(
+        self, graph: Digraph, now: float, *, epoch: int = 0, left_out: Iterable[str] = ()
+    ) -> list[Output]:
         """Announce the refinement of the round just decided: the same members (the shell
         checks they are all still there; a member that left since is a reason not to refine),
         ``graph`` for the new round id, ``refine.m`` points, and in the announce the refined
@@ -242,10 +246,10 @@ class BaseStationMachine:
             raise LocalProtocolError("nothing to refine: no round was just decided, or the zone does not refine",
                                      round_id=None, sender=None, phase=self.phase.value)  # fmt: skip
         refines = Refinement(r.announce.round_id, r.digest, r.positions, refine.span, r.offset)
-        return self._open(r.plan.members, graph, now, epoch, refines)
+        return self._open(r.plan.members, graph, now, epoch, refines, tuple(sorted(set(left_out))))
 
     def _open(self, names: tuple[str, ...], graph: Digraph, now: float, epoch: int,
-              refines: Refinement | None) -> list[Output]:  # fmt: skip
+              refines: Refinement | None, left_out: tuple[str, ...] = ()) -> list[Output]:  # fmt: skip
         sub = Digraph.from_edges(names, {v: [t for t in graph.out.get(v, ()) if t in names] for v in names})
         dummy: str | None = None
         if sub.sinks():
@@ -258,7 +262,7 @@ class BaseStationMachine:
         out = {v: tuple(sub.out[v]) for v in names}
         try:
             root, round_seats = seats(names, out, dummy, self._next_round, p.mask is not MaskMode.AFFINE)
-            announce = self._announce(names, root, dummy, epoch, refines)
+            announce = self._announce(names, root, dummy, epoch, refines, left_out)
         except ValueError as exc:  # an epoch or member set a message cannot carry
             raise LocalProtocolError(f"cannot announce: {exc}", round_id=self._next_round, sender=None,
                                      phase=self.phase.value) from exc  # fmt: skip
@@ -281,8 +285,9 @@ class BaseStationMachine:
         return output
 
     def _announce(
-        self, names: tuple[str, ...], root: bytes, dummy: str | None, epoch: int, refines: Refinement | None
-    ) -> Announce:
+        self, names: tuple[str, ...], root: bytes, dummy: str | None, epoch: int, refines: Refinement | None,
+        left_out: tuple[str, ...] = (),
+    ) -> Announce:  # fmt: skip
         p = self.params
         m = p.grid.m if refines is None or p.refine is None else p.refine.m
         return Announce(
@@ -292,7 +297,7 @@ class BaseStationMachine:
             grid_lo_kmh=p.grid.lo_kmh, grid_hi_kmh=p.grid.hi_kmh, grid_m=m,
             arithmetic=p.arithmetic, frac_bits=p.frac_bits, mask=p.mask,
             affine_a=p.affine_a, affine_b=p.affine_b, timeout_s=p.timeout_s, epoch=epoch,
-            cost_bound=p.cost_bound, refines=refines, vertex=p.vertex,
+            cost_bound=p.cost_bound, refines=refines, vertex=p.vertex, left_out=left_out,
         )  # fmt: skip
 
     def handle(self, message: Message, now: float, sender: str | None = None) -> list[Output]:

@@ -16,6 +16,7 @@ Bodies (all keys required, no others allowed)::
     announce : r:int z:str base:str n:int lead:str md:bin(32) ro:bin(32) nc:int dummy:str|nil
                lo:float hi:float m:int ar:str fb:int mask:str a:float b:float to:float ep:int
                cb:float [rf:REFINES, only in a refinement round] [vx:true, only in a vertex round]
+               [lx:[str], the bridge participants left out, only when some are]
     REFINES  : [r:int, ad:bin(32), idx:[int], span:float] (the round it refines: refine.py),
                [..., vo:float] if that round was a vertex round
     seat     : r:int node:str i:int out:[str] in:[str] path:[bin(32)] pl:[PLACE] mem:[str]
@@ -32,7 +33,7 @@ Bodies (all keys required, no others allowed)::
 sealed payload is a binding header (binding.py) and the VEC map of its vector; an aggregate's
 envelope body is a binding header and its body, sealed to the base station.
 
-Optional keys (``rf``, ``vx``, ``vo``) are left out when unset, so messages without them keep
+Optional keys (``rf``, ``vx``, ``lx``, ``vo``) are left out when unset, so messages without them keep
 their bytes. Decoding checks exact types (a bool is not an int, an int is not a float), rejects missing or
 extra keys and any size mismatch, and raises :class:`CodecError` on anything malformed; it never
 unpickles. msgpack itself is given hard limits per container (:data:`ENVELOPE_LIMITS`,
@@ -115,11 +116,12 @@ BODY_KEYS: dict[Kind, frozenset[str]] = {
 
 
 OPTIONAL_KEYS: dict[Kind, frozenset[str]] = {
-    Kind.ANNOUNCE: frozenset({"rf", "vx"}),
+    Kind.ANNOUNCE: frozenset({"rf", "vx", "lx"}),
     Kind.RESULT: frozenset({"vo"}),
 }
 """Keys a body may carry on top of BODY_KEYS: a refinement's ``rf``, a vertex round's ``vx`` and
-its result's ``vo``. Left out when unset, so other messages keep their bytes."""
+its result's ``vo``, a bridge round's left-out participants ``lx``. Left out when unset, so other
+messages keep their bytes."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -301,6 +303,8 @@ def _announce_obj(a: Announce) -> dict[str, Any]:
             obj["rf"].append(float(rf.offset))
     if a.vertex:
         obj["vx"] = True
+    if a.left_out:
+        obj["lx"] = list(a.left_out)
     return obj
 
 
@@ -320,8 +324,19 @@ def _announce_from(m: dict[str, Any], what: str) -> Announce:
         timeout_s=_typed(m, "to", float, what), epoch=_typed(m, "ep", int, what),
         cost_bound=_typed(m, "cb", float, what),
         refines=_refinement(m["rf"], f"{what}.rf") if "rf" in m else None,
-        vertex=_flag(m, "vx", what),
+        vertex=_flag(m, "vx", what), left_out=_left_out(m, what),
     )  # fmt: skip
+
+
+def _left_out(m: dict[str, Any], what: str) -> tuple[str, ...]:
+    """The optional ``lx``: absent, or a non-empty list of ids (an empty one would be a second
+    encoding of none)."""
+    if "lx" not in m:
+        return ()
+    ids = _str_list(m, "lx", what)
+    if not ids:
+        raise CodecError(f"{what}.lx: expected a non-empty list or no key")
+    return ids
 
 
 def _flag(m: dict[str, Any], key: str, what: str) -> bool:

@@ -211,6 +211,11 @@ class Announce:
     its grid bounds the refined round's)."""
     vertex: bool = False
     """The result carries the vertex offset (mpccsas/vertex.py); never with a permuted mask."""
+    left_out: tuple[str, ...] = ()
+    """Bridge topology: the participants of the epoch's signed radio graph that the base station
+    leaves out of this round (not checked in, blamed), ascending. The members are the rest (less
+    those the zone's policy seats out), so every member recomputes the roster and its own
+    neighbourhood from the bridge's graph; this list is all the base chooses (README)."""
 
     def __post_init__(self) -> None:
         _check_round(self.round_id)
@@ -252,6 +257,13 @@ class Announce:
             raise ValueError("vertex must be a bool")
         if self.vertex and self.mask is MaskMode.GROUP_PERMUTED:
             raise ValueError("a vertex needs the neighbours' order: not with mask group-permuted")
+        left = self.left_out
+        if not isinstance(left, tuple) or len(left) > MAX_MEMBERS:
+            raise ValueError(f"left_out is a tuple of at most {MAX_MEMBERS} ids")
+        for v in left:
+            _check_id("left_out", v)
+        if any(b <= a for a, b in itertools.pairwise(left)) or {self.base, self.leader} & set(left):
+            raise ValueError("left_out ids ascend, and name neither the base station nor the leader")
 
     @property
     def dtype(self) -> str:

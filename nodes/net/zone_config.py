@@ -31,6 +31,7 @@ rule. Example (configs/paper_case1.toml)::
     min_members = 3         # rounds with fewer members are refused (the base skips them)
     min_out = 1             # out-neighbours that are vehicles, not the dummy
     min_in = 1              # in-neighbours (vehicles that share with it); at least 1
+    max_left_out = 0.25     # bridge: share of the zone's participants an announce may leave out
     advice_kmh = [5.0, 140.0]  # the road's safe band: advice outside it is never adopted
 
     [[fleet]]               # static fleets: ids are <model>-<n>, n = 1..count
@@ -84,6 +85,9 @@ class PolicyConfig:
     min_in: int = 1
     advice_kmh: tuple[float, float] | None = None
     """None: the grid's range."""
+    max_left_out: float = 0.25
+    """Bridge topology: the share of the epoch's participants an announce may leave out (at
+    least one car; nodes/roles/topology.py)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -271,7 +275,7 @@ def _refine(table: object) -> Refine | None:
 def _policy(table: dict[str, Any], params: RoundParams) -> PolicyConfig:
     if not isinstance(table, dict):
         raise ConfigError("policy: must be a table")
-    _only(table, {"masks", "min_members", "min_out", "min_in", "advice_kmh"}, "policy")
+    _only(table, {"masks", "min_members", "min_out", "min_in", "advice_kmh", "max_left_out"}, "policy")
     names = _get(table, "masks", list, "policy", sorted(m.value for m in DEFAULT_MASKS))
     try:
         masks = frozenset(MaskMode(n) for n in names)
@@ -294,7 +298,10 @@ def _policy(table: dict[str, Any], params: RoundParams) -> PolicyConfig:
         if not ok or not 0 <= band[0] < band[1]:
             raise ConfigError(f"policy.advice_kmh: must be [lo, hi] km/h with 0 <= lo < hi, got {band!r}")
         band = (float(band[0]), float(band[1]))
-    return PolicyConfig(masks, min_members, min_out, min_in, band)
+    left = _get(table, "max_left_out", (int, float), "policy", 0.25)
+    if not 0 <= left <= 1:
+        raise ConfigError(f"policy.max_left_out: must be a share of the zone's participants in [0, 1], got {left!r}")
+    return PolicyConfig(masks, min_members, min_out, min_in, band, float(left))
 
 
 def load(path: Path, zone: str | None = None) -> ZoneConfig:

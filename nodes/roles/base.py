@@ -31,7 +31,7 @@ from nodes.net.runtime import Item, NodeRuntime, run_loop
 from nodes.net.transcript import Transcript
 from nodes.net.zone_config import ZoneConfig
 from nodes.net.zone_config import load as load_zone
-from nodes.roles.topology import round_members_for
+from nodes.roles.topology import graph_hint, left_out_allowed, left_out_for, round_members_for
 
 DEFAULT_DUMMY = "dummy"
 EXCLUDE_AFTER = 2
@@ -301,9 +301,20 @@ class BaseNode:
         lockstep only those the bridge still sees in the zone (a car that left is being
         stopped: no point waiting for it)."""
         present = self.members - self.excluded() - self.sit_out_next
-        if self.schedule == "step" and self.bridge_members is not None:
+        if (self.schedule == "step" or self.zone.graph.topology == "bridge") and self.bridge_members is not None:
             return sorted(present & self.bridge_members)
         return sorted(present)
+
+    def _left_out(self, present: list[str]) -> tuple[list[str], list[str]] | None:
+        """Bridge topology: (left out, present) of the round, as every member recomputes them
+        (nodes/roles/topology.py); None if more are left out than the vehicles' policy lets
+        a round leave out (no round: they would refuse it). Other topologies: ([], present)."""
+        if self.zone.graph.topology != "bridge" or self.bridge_members is None:
+            return [], present
+        left, kept = left_out_for(self.bridge_members, set(present), self.bridge_graph or {}, self.zone.policy)
+        if len(left) > left_out_allowed(self.zone.policy, len(self.bridge_members)):
+            return None
+        return left, kept
 
     def on_tick(self) -> float:
         now = time.monotonic()
@@ -354,14 +365,20 @@ class BaseNode:
         # announce yet takes only ids near its own clock.
         self.machine.skip_to(time.time_ns() // 1_000_000)
         rid = self.machine.next_round_id
+        chosen = self._left_out(present)
+        left_out, kept = chosen if chosen is not None else ([], [])
         # Only rounds the vehicles' policy accepts: members without a vehicle to share with sit
         # out, and too small a group gets no round (its members would be exposed).
-        members, graph = round_members_for(present, self.zone.graph, self.zone.policy, rid, self.bridge_graph)
+        hint = graph_hint(self.zone.graph, rid, self.bridge_epoch)
+        members, graph = round_members_for(kept, self.zone.graph, self.zone.policy, hint, self.bridge_graph)
         self.sat_out += len(present) - len(members)
         if not members:
             # Nobody to advise this step: say so, so a lockstep bridge does not wait.
             self.timing = _Timing(time.time(), self.bridge_epoch)
             reason = "no members" if not present else f"{len(present)} present, too few for the policy"
+            if chosen is None:
+                reason = (f"{len(self.bridge_members or ())} zone cars, too many of them not checked in for the "
+                          f"policy's max_left_out")  # fmt: skip
             self._report(-1, "empty", (), reason=reason, wire_index=-1)
             if self.schedule == "period":
                 self.next_round_at = now + self.period_s
@@ -369,7 +386,7 @@ class BaseNode:
         self.started = True
         self.next_round_at = now + self.period_s
         try:
-            outputs = self.machine.start_round(members, graph, now, epoch=self.bridge_epoch)
+            outputs = self.machine.start_round(members, graph, now, epoch=self.bridge_epoch, left_out=left_out)
         except MpccsasError as exc:
             self.rt.log.error("cannot start a round: %s", codec.show(str(exc), 200))
             return
@@ -385,15 +402,21 @@ class BaseNode:
             return
         members = list(plan.members)
         rid = self.machine.next_round_id
-        if not set(members) <= set(self.round_members()):
+        present = self.round_members()
+        if not set(members) <= set(present):
             self.rt.log.info("round %d not refined: a member left", plan.announce.round_id)
             return
-        seated, graph = round_members_for(members, self.zone.graph, self.zone.policy, rid, self.bridge_graph)
+        chosen = self._left_out(present)
+        left_out, kept = chosen if chosen is not None else ([], [])
+        if self.zone.graph.topology != "bridge":
+            kept = members
+        hint = graph_hint(self.zone.graph, rid, self.bridge_epoch)
+        seated, graph = round_members_for(kept, self.zone.graph, self.zone.policy, hint, self.bridge_graph)
         if sorted(seated) != sorted(members):
             self.rt.log.info("round %d not refined: a member would sit out", plan.announce.round_id)
             return
         try:
-            outputs = self.machine.start_refinement(graph, now, epoch=self.bridge_epoch)
+            outputs = self.machine.start_refinement(graph, now, epoch=self.bridge_epoch, left_out=left_out)
         except MpccsasError as exc:
             self.rt.log.error("cannot start a refinement: %s", codec.show(str(exc), 200))
             return

@@ -236,10 +236,13 @@ class ParticipantNode:
         body = self.rt.decode_bridge_report(item, "graph")
         if body is None or self.radio is None:
             return
-        if self.graph_runs.check(body, time.time()) is Verdict.STALE:
+        verdict = self.graph_runs.check(body, time.time())
+        if verdict is Verdict.STALE:
             self.rt.count("stale", f"graph of bridge run {codec.show(body.get('run'))}, not a fresh one")
             return
-        self.radio.add(body["epoch"], body["out"])
+        if verdict is Verdict.NEW:
+            self.radio.reset()  # a new bridge run: its epochs start again
+        self.radio.add(body["epoch"], body["out"], body["members"])
         per = body.get("per", {})
         self.per_from = {
             v: rates[targets.index(self.me)] for v, rates in per.items()
@@ -477,6 +480,8 @@ def run(args: argparse.Namespace) -> int:
         # Shares must come from a CSPRNG: os.urandom, not a seeded Generator.
         draw = bytes_source(os.urandom)
         here = load_zone(a.config, a.zone) if a.config is not None else None
+        if truth is not None and here is not None:
+            truth.follow(here.graph, here.policy)  # the zone's public rule decides the seat, not the base
         check = truth.check if truth is not None else (graph_check(here.graph, me) if here is not None else None)
         # Every id a seat names is checked against the certificates this node verified itself.
         roles = rt.roles.get

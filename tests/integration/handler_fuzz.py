@@ -32,8 +32,10 @@ from mpccsas import codec
 from mpccsas.auth import Keyring
 from mpccsas.basestation import BaseStationMachine
 from mpccsas.binding import Binding
+from mpccsas.checkin import CheckIns
 from mpccsas.graph import Digraph
 from mpccsas.messages import Abort, Aggregate, Announce, GroupKey, Nack, Result, Seat, Share, Vector
+from mpccsas.notice import Notice
 from mpccsas.sharing import bytes_source
 from mpccsas.vehicle import DummyMachine, VehicleMachine
 from nodes.net import keys as keyfiles
@@ -76,7 +78,8 @@ class Targets:
                 rt.roles[k.identity.node_id] = k.role
         zone = _zone_config()
         base_rt = self.rts["base"]
-        self.base = BaseNode(base_rt, BaseStationMachine("base", zone.round, dummy_id="dummy"), zone, 0.5, 1, "dummy")
+        machine = BaseStationMachine("base", zone.round, dummy_id="dummy", sealer=base_rt.keyring)
+        self.base = BaseNode(base_rt, machine, zone, 0.5, 1, "dummy", CheckIns(base_rt.keyring))
         vrt = self.rts["vehicle"]
         vehicle = VehicleMachine(IDS[1], "base", lambda s: 100.0 + s, vrt.keyring, bytes_source(np.random.bytes))
         self.vehicle = ParticipantNode(vrt, vehicle, "base")
@@ -90,7 +93,7 @@ class Targets:
             "observer": self.observer.handle, "bridge": self.bridge._on_item,
         }  # fmt: skip
         self.tags = {
-            "base": ("aggregate", "graph", "member"),
+            "base": ("aggregate", "graph", "member", "notice"),
             "vehicle": ("base", "share", "groupkey", "nack", "seat"),
             "dummy": ("base", "share", "nack", "seat"),
             "observer": ("report", "advice"),
@@ -116,6 +119,10 @@ class Targets:
             rings[IDS[0]].pack(Nack(1, IDS[0], IDS[1], rings[IDS[0]].seal(
                 Binding("nack", ZONE, 1, IDS[0], IDS[1], ad), b""))),
             rings[IDS[0]].pack(Aggregate(1, IDS[0], vec, "base", ad)),
+            # members' notices to the base station (mpccsas/notice.py): "I sit out", "I wait for"
+            *(rings[IDS[0]].pack(Nack(1, IDS[0], "base", rings[IDS[0]].seal(
+                Binding("nack", ZONE, 1, IDS[0], "base", ad), n.encode())))
+              for n in (Notice(), Notice((IDS[1],)))),
             rings["base"].pack(Result(1, (2,), ad)), rings["base"].pack(Abort(1, "x")),
             rings["base"].pack(Result(1, (2,), ad, 0.25)),  # a vertex result (mpccsas/vertex.py)
             rings["base"].pack(dataclasses.replace(a, vertex=True)),
@@ -148,6 +155,7 @@ def _key(tag: str, suffix: str) -> str:
         "share": f"share/{IDS[1]}",
         "groupkey": f"gkey/{IDS[1]}",
         "nack": f"nack/{IDS[1]}",
+        "notice": "nack/base",
         "seat": f"seat/{IDS[1]}",
         "member": f"member/{suffix}",
         "aggregate": "aggregate",

@@ -141,7 +141,10 @@ def test_round_graphs_respect_topology_and_out_degree() -> None:
     assert all(rnd.out_degree(v) == 3 for v in members)
     radio = {v: [u for u in members if u != v] + ["stranger"] for v in members}
     bounded = build_graph(members, GraphConfig("bridge", out_degree=2), 5, radio)
-    assert all(bounded.out_degree(v) == 2 for v in members)
+    # out_degree picks, plus one edge to a car no pick reached (so every car has an in-neighbour)
+    assert all(2 <= bounded.out_degree(v) <= 3 for v in members)
+    assert sum(bounded.out_degree(v) for v in members) <= 2 * len(members) + len(members) // 2
+    assert all(any(v in bounded.out[u] for u in members) for v in members)
     assert all("stranger" not in bounded.out[v] for v in members)
     everyone = build_graph(members, GraphConfig("bridge", out_degree=0), 5, radio)
     assert all(everyone.out_degree(v) == 7 for v in members)
