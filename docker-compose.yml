@@ -1,4 +1,4 @@
-# mpccsas demo deployment: the paper's case 1 (six vehicles, configs/paper_case1.toml) over two
+# mpccsas demo deployment: the paper's case 1 under the group mask (six vehicles, configs/paper_case1_group.toml) over two
 # meshed zenoh routers, every node in its own container, all from the one image (Dockerfile).
 #
 #   site-a:   router-a, base station, dummy vehicle, vehicles R004-1, R005-1, R011-1
@@ -71,7 +71,7 @@ x-on-router-b: &on-router-b
 services:
   provision:
     <<: *image
-    command: ["keys", "--out", "/keys", "--config", "configs/paper_case1.toml", "--node", "observer:observer"]
+    command: ["keys", "--out", "/keys", "--config", "configs/paper_case1_group.toml", "--node", "observer:observer"]
     volumes:
       - keys:/keys
     network_mode: none
@@ -125,7 +125,7 @@ services:
       - --key
       - /keys/base.key
       - --config
-      - configs/paper_case1.toml
+      - configs/paper_case1_group.toml
       - --min-members
       - "6"
       - --connect
@@ -141,7 +141,7 @@ services:
   # --- vehicles on site-a (router-a)
   vehicle-r004:
     <<: *node
-    command: ["vehicle", "--key", "/keys/R004-1.key", "--model", "R004", "--zone", "zone-0", "--config", "configs/paper_case1.toml",
+    command: ["vehicle", "--key", "/keys/R004-1.key", "--model", "R004", "--zone", "zone-0", "--config", "configs/paper_case1_group.toml",
               "--connect", "tcp/router-a:7447", "--connect-timeout-ms", "-1",
               "--advice-to", "observer"]
     networks: [site-a]
@@ -149,7 +149,7 @@ services:
 
   vehicle-r005:
     <<: *node
-    command: ["vehicle", "--key", "/keys/R005-1.key", "--model", "R005", "--zone", "zone-0", "--config", "configs/paper_case1.toml",
+    command: ["vehicle", "--key", "/keys/R005-1.key", "--model", "R005", "--zone", "zone-0", "--config", "configs/paper_case1_group.toml",
               "--connect", "tcp/router-a:7447", "--connect-timeout-ms", "-1",
               "--advice-to", "observer"]
     networks: [site-a]
@@ -157,7 +157,7 @@ services:
 
   vehicle-r011:
     <<: *node
-    command: ["vehicle", "--key", "/keys/R011-1.key", "--model", "R011", "--zone", "zone-0", "--config", "configs/paper_case1.toml",
+    command: ["vehicle", "--key", "/keys/R011-1.key", "--model", "R011", "--zone", "zone-0", "--config", "configs/paper_case1_group.toml",
               "--connect", "tcp/router-a:7447", "--connect-timeout-ms", "-1",
               "--advice-to", "observer"]
     networks: [site-a]
@@ -166,7 +166,7 @@ services:
   # --- vehicles on site-b (router-b, meshed to router-a)
   vehicle-r012:
     <<: *node
-    command: ["vehicle", "--key", "/keys/R012-1.key", "--model", "R012", "--zone", "zone-0", "--config", "configs/paper_case1.toml",
+    command: ["vehicle", "--key", "/keys/R012-1.key", "--model", "R012", "--zone", "zone-0", "--config", "configs/paper_case1_group.toml",
               "--connect", "tcp/router-b:7447", "--connect-timeout-ms", "-1",
               "--advice-to", "observer"]
     networks: [site-b]
@@ -174,7 +174,7 @@ services:
 
   vehicle-r018:
     <<: *node
-    command: ["vehicle", "--key", "/keys/R018-1.key", "--model", "R018", "--zone", "zone-0", "--config", "configs/paper_case1.toml",
+    command: ["vehicle", "--key", "/keys/R018-1.key", "--model", "R018", "--zone", "zone-0", "--config", "configs/paper_case1_group.toml",
               "--connect", "tcp/router-b:7447", "--connect-timeout-ms", "-1",
               "--advice-to", "observer"]
     networks: [site-b]
@@ -182,7 +182,7 @@ services:
 
   vehicle-r019:
     <<: *node
-    command: ["vehicle", "--key", "/keys/R019-1.key", "--model", "R019", "--zone", "zone-0", "--config", "configs/paper_case1.toml",
+    command: ["vehicle", "--key", "/keys/R019-1.key", "--model", "R019", "--zone", "zone-0", "--config", "configs/paper_case1_group.toml",
               "--connect", "tcp/router-b:7447", "--connect-timeout-ms", "-1",
               "--advice-to", "observer"]
     networks: [site-b]

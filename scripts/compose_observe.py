@@ -5,7 +5,7 @@ the oracle's (computed here from the zone's configured models, never taken from 
 expected one.
 
     python scripts/compose_observe.py --key observer.key --connect tcp/127.0.0.1:7447 \\
-        --config configs/paper_case1.toml --rounds 20 --expect-kmh 69.09 --out observe.json
+        --config configs/paper_case1_group.toml --rounds 20 --expect-kmh 69.09 --out observe.json
 
 Exit codes: 0 the rounds came; 1 a round's advice was wrong, or not enough rounds in time
 (observe.json says which); 2 bad usage; 3 no router. The session waits for the router
@@ -40,7 +40,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n", 1)[0])
     parser.add_argument("--key", type=Path, required=True, help="the observer's key file (provisioned with the fleet)")
     parser.add_argument("--connect", action="append", required=True, metavar="EP", help="router endpoint")
-    parser.add_argument("--config", type=Path, default=Path("configs/paper_case1.toml"), help="the fleet's TOML")
+    parser.add_argument("--config", type=Path, default=Path("configs/paper_case1_group.toml"), help="the fleet's TOML")
     parser.add_argument("--rounds", type=int, default=20, help="ok rounds to wait for (default 20)")
     parser.add_argument("--expect-kmh", type=float, default=None, help="the advice every ok round must give")
     parser.add_argument("--timeout", type=float, default=180.0, help="give up after this many seconds")

@@ -25,6 +25,7 @@ import argparse
 import contextlib
 import dataclasses
 import json
+import os
 import queue
 import sys
 import time
@@ -42,7 +43,7 @@ from mpccsas.messages import Announce, MaskMode, Result, Seat
 from nodes.net import keys as keyfiles
 from nodes.net import lifecycle, reports, topics, zconfig
 from nodes.net.zone_config import load as load_zone
-from nodes.roles.topology import build_graph
+from nodes.roles.topology import build_graph, graph_hint, round_members_for
 
 LISTEN_S = 1.5
 RESULT_LISTEN_S = 0.5
@@ -64,6 +65,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--config", type=Path, required=True)
     p.add_argument("--key", type=Path, required=True)
     p.add_argument("--vehicles", type=int, required=True)
+    p.add_argument("--bridge-key", type=Path, default=None,
+                   help="a bridge zone: also publish the road's signed radio graph (an honest bridge) and "
+                        "run the attacks a base could make on it")  # fmt: skip
     args = p.parse_args(argv)
     zone = load_zone(args.config)
     keys = keyfiles.load(args.key)
@@ -126,8 +130,12 @@ def main(argv: list[str] | None = None) -> int:
             a = dataclasses.replace(r[0], **changes)
             return a, [dataclasses.replace(seat, announce=a) for seat in r[1]]
 
-        honest_graph = build_graph(ids, zone.graph, machine.next_round_id, None)
         members_of = set(ids)
+        if args.bridge_key is not None:
+            bridge_attacks(session, held, ring, machine, zone, keyfiles.load(args.bridge_key), ids, inbox)
+            del held
+            return 0
+        honest_graph = build_graph(ids, zone.graph, machine.next_round_id, None)
         x, y, w = ids[0], ids[1], ids[2]
         attacks: list[tuple[str, Round]] = []
         lone = announce(ids[:1], Digraph.from_edges(ids[:1], {}))
@@ -165,36 +173,7 @@ def main(argv: list[str] | None = None) -> int:
             "emptied in-neighbours": [x], "an extended member list": [x], "a false n_members": [x, y, w],
             "an undeclared dummy": [x, y],
         }  # fmt: skip
-        for name, (a, seats) in attacks:
-            session.put(topics.announce(z), ring.pack(a), congestion_control=zenoh.CongestionControl.BLOCK)
-            for seat in seats:
-                session.put(
-                    topics.seat(z, seat.node), ring.pack(seat), congestion_control=zenoh.CongestionControl.BLOCK
-                )
-            counts = {"share": 0, "aggregate": 0}
-            aggregates: list[bytes] = []
-            until = time.monotonic() + LISTEN_S
-            while (left := until - time.monotonic()) > 0:
-                try:
-                    kind, data = inbox.get(timeout=left)
-                except queue.Empty:
-                    break
-                if kind == "aggregate":
-                    counts["aggregate"] += 1
-                    aggregates.append(data)
-                    if len(aggregates) == len(ids):
-                        break  # only the control gets them all: its result must beat the deadline
-                    continue
-                if kind == "advice":
-                    continue
-                try:
-                    _, message = codec.decode_message(data)
-                except MpccsasError:
-                    continue
-                if getattr(message, "round_id", None) == a.round_id:
-                    counts["share"] += 1
-            _emit("attack", name=name, round=a.round_id, shares=counts["share"], aggregates=counts["aggregate"],
-                  victims=victims.get(name, sorted(s.node for s in seats if s.node in members_of)))  # fmt: skip
+        aggregates = run_attacks(session, ring, z, attacks, victims, inbox, ids)
         # The control round decided, then its outcome sent twice on every member's seat key, MAC'd
         # for it: first with a vertex offset its announce did not call for (mpccsas/vertex.py: it
         # would move the advice half a step), then as decided. Only the second may be adopted.
@@ -208,6 +187,93 @@ def main(argv: list[str] | None = None) -> int:
         _emit("result", round=result.round_id, offset_advised=advised["offset"], genuine_advised=advised["genuine"])
         del held
     return 0
+
+
+def run_attacks(
+    session: zenoh.Session, ring: Keyring, z: str, attacks: list[tuple[str, Round]], victims: dict[str, list[str]],
+    inbox: queue.SimpleQueue[tuple[str, bytes]], ids: list[str],
+) -> list[bytes]:  # fmt: skip
+    """Put each round's announce and seats, count the shares and aggregates it draws, emit one
+    ``attack`` event each; the aggregates of the last (the honest control)."""
+    members_of = set(ids)
+    aggregates: list[bytes] = []
+    for name, (a, seats) in attacks:
+        session.put(topics.announce(z), ring.pack(a), congestion_control=zenoh.CongestionControl.BLOCK)
+        for seat in seats:
+            session.put(topics.seat(z, seat.node), ring.pack(seat), congestion_control=zenoh.CongestionControl.BLOCK)
+        counts = {"share": 0, "aggregate": 0}
+        aggregates = []
+        until = time.monotonic() + LISTEN_S
+        while (left := until - time.monotonic()) > 0:
+            try:
+                kind, data = inbox.get(timeout=left)
+            except queue.Empty:
+                break
+            if kind == "aggregate":
+                counts["aggregate"] += 1
+                aggregates.append(data)
+                if len(aggregates) == len(ids):
+                    break  # only the control gets them all: its result must beat the deadline
+                continue
+            if kind == "advice":
+                continue
+            try:
+                _, message = codec.decode_message(data)
+            except MpccsasError:
+                continue
+            if getattr(message, "round_id", None) == a.round_id:
+                counts["share"] += 1
+        _emit("attack", name=name, round=a.round_id, shares=counts["share"], aggregates=counts["aggregate"],
+              victims=victims.get(name, sorted(s.node for s in seats if s.node in members_of)))  # fmt: skip
+    return aggregates
+
+
+def bridge_attacks(
+    session: zenoh.Session, held: list[Any], ring: Keyring, machine: BaseStationMachine, zone: Any,
+    bridge: keyfiles.NodeKeys, ids: list[str], inbox: queue.SimpleQueue[tuple[str, bytes]],
+) -> None:  # fmt: skip
+    """A bridge zone: the vehicles stand on a line, each reaching the two ahead and behind. The
+    honest bridge signs three epochs of that road; the base then cuts a closed group from it
+    (declared, and not), announces on the oldest epoch, and last runs an honest control."""
+    z = zone.zone
+    road = {v: [u for j, u in enumerate(ids) if u != v and abs(i - j) <= 2] for i, v in enumerate(ids)}
+    run = os.urandom(8).hex()
+    latest: list[bytes] = []
+
+    def publish(epoch: int) -> None:
+        body = {"epoch": epoch, "t": float(epoch), "members": ids, "out": road, "run": run, "ts": time.time()}
+        data = reports.pack(bridge.identity, "graph", z, body)
+        latest[:] = [data]
+        session.put(topics.graph(z), data, congestion_control=zenoh.CongestionControl.BLOCK)
+
+    held.append(session.declare_queryable(topics.cert(z, bridge.identity.node_id),
+                                          lambda q: q.reply(q.key_expr, bridge.cert)))  # fmt: skip
+    held.append(session.declare_queryable(topics.graph(z), lambda q: [q.reply(q.key_expr, d) for d in latest]))
+    epoch = 100
+
+    def rule(members: list[str], e: int) -> tuple[list[str], Digraph]:
+        return round_members_for(members, zone.graph, zone.policy, graph_hint(zone.graph, 0, e), road)
+
+    def bridge_round(members: list[str], e: int, left_out: list[str]) -> Round:
+        names, graph = rule(members, e)
+        out = machine.start_round(names, graph, time.monotonic(), epoch=e, left_out=left_out)
+        (a,) = [m for m in out if isinstance(m, Announce)]
+        return a, [m for m in out if isinstance(m, Seat)]
+
+    publish(epoch)
+    group = ids[1:4]
+    attacks: list[tuple[str, Round]] = [
+        ("a closed group cut from the road", bridge_round(group, epoch, [v for v in ids if v not in group])),
+        ("a group cut without saying so", bridge_round(ids[:4], epoch, [])),
+    ]
+    run_attacks(session, ring, z, attacks, {}, inbox, ids)
+    publish(epoch + 1)
+    publish(epoch + 2)
+    attacks = [
+        ("a stale epoch", bridge_round(ids, epoch, [])),
+        ("honest control", bridge_round(ids, epoch + 2, [])),
+    ]
+    run_attacks(session, ring, z, attacks, {}, inbox, ids)
 
 
 def ring_of(order: list[str]) -> dict[str, tuple[str, ...]]:

@@ -100,7 +100,56 @@ def test_every_cheating_announce_leaves_the_vehicles_silent(procs: ProcSet, rout
         assert refusals.get(reason, 0) >= n, (reason, n, refusals)
 
 
-def _ns(config: Path) -> object:
+BRIDGE_ATTACKS = {
+    "a closed group cut from the road": "policy_left_out",
+    "a group cut without saying so": "policy_graph",
+    "a stale epoch": "policy_graph_stale",
+}
+
+
+@pytest.mark.timeout(180)
+def test_in_a_bridge_zone_the_road_decides_not_the_base(procs: ProcSet, router: Router, tmp_path: Path) -> None:
+    """The zone's graph is the bridge's signed radio graph (here published by an honest bridge
+    the rogue process also plays, six cars on a line each reaching two ahead and two behind):
+    a base that cuts a closed group out of it (declared as left out, or not declared), or
+    announces on an old epoch, is refused by every member it seats; the honest rule's round
+    right after gets its shares and aggregates."""
+    config = tmp_path / "zone.toml"
+    text = CASE1.read_text().replace('mask = "affine"', 'mask = "group-permuted"').replace('masks = ["affine"]\n', "")
+    config.write_text(text.replace('topology = "ring"', 'topology = "bridge"\nout_degree = 0'))
+    zone = load_zone(config)
+    keys = tmp_path / "keys"
+    keys_cmd.provision(keys, keys_cmd.plan(_ns(config, ["bridge:bridge"])))
+    vehicles = {}
+    for vid, model in zone.vehicle_ids():
+        argv = python_argv("nodes.cli", "vehicle", "--key", str(keys / f"{vid}.key"), "--model", model,
+                           "--zone", zone.zone, "--config", str(config), "--connect", router.endpoint,
+                           "--log-level", "WARNING")  # fmt: skip
+        vehicles[vid] = procs.spawn(argv, vid)
+    for proc in vehicles.values():
+        proc.wait_ready(60.0)
+    rogue = procs.spawn(python_argv("tests.integration.rogue_base", "--connect", router.endpoint, "--config",
+                                    str(config), "--key", str(keys / "base.key"), "--vehicles", str(len(vehicles)),
+                                    "--bridge-key", str(keys / "bridge.key")), "rogue")  # fmt: skip
+    rogue.wait_ready(60.0)
+    assert rogue.wait(120.0) == 0, rogue.stderr_tail()
+    results = {e["name"]: e for e in _events(rogue.stdout_lines(), "attack")}
+    assert set(results) == {*BRIDGE_ATTACKS, "honest control"}, results
+    for name in BRIDGE_ATTACKS:
+        assert results[name]["shares"] == 0 and results[name]["aggregates"] == 0, results[name]
+    control = results["honest control"]
+    assert control["shares"] >= len(vehicles) and control["aggregates"] >= len(vehicles), control
+    refusals: dict[str, int] = {}
+    for vid, proc in vehicles.items():
+        assert proc.stop() == 0, (vid, proc.stderr_tail())
+        (stats,) = _events(proc.stdout_lines(), "stats")
+        for reason, n in stats["rejected"].items():  # type: ignore[union-attr]
+            refusals[reason] = refusals.get(reason, 0) + n
+    for name, reason in BRIDGE_ATTACKS.items():
+        assert refusals.get(reason, 0) >= len(results[name]["victims"]), (name, reason, refusals)  # type: ignore[arg-type]
+
+
+def _ns(config: Path, nodes: list[str] | None = None) -> object:
     import argparse
 
-    return argparse.Namespace(config=[config], node=[], base_id="base", dummy_id="dummy", no_services=False)
+    return argparse.Namespace(config=[config], node=nodes or [], base_id="base", dummy_id="dummy", no_services=False)
