@@ -46,21 +46,34 @@ def build_graph(members: list[str], cfg: GraphConfig, round_hint: int, bridge: d
     # bridge: the radio neighbours the SUMO bridge published, at most out_degree of them (0:
     # all), a fresh pick every epoch; then every car that a radio neighbour could reach but
     # none picked gets one of them (so it has an in-neighbour, and its policy takes part).
+    # Every member recomputes this each round (nodes/roles/topology.py RadioTruth): one draw of
+    # random keys for every candidate edge, each car keeping its out_degree lowest, costs a
+    # fraction of a numpy call per car.
     rng = np.random.default_rng([cfg.seed, round_hint])
     known = set(members)
     reach = {v: [u for u in (bridge or {}).get(v, []) if u in known and u != v] for v in members}
+    keys = rng.random(sum(len(c) for c in reach.values()) + len(members)).tolist()
     out: dict[str, list[str]] = {}
+    pos = 0
     for v in members:
         candidates = reach[v]
-        if cfg.out_degree and len(candidates) > cfg.out_degree:
-            candidates = [str(u) for u in rng.choice(candidates, size=cfg.out_degree, replace=False)]
-        out[v] = list(candidates)
+        k = len(candidates)
+        if cfg.out_degree and k > cfg.out_degree:
+            ranked = sorted(range(k), key=lambda j, base=pos: keys[base + j])[: cfg.out_degree]
+            out[v] = [candidates[j] for j in sorted(ranked)]
+        else:
+            out[v] = list(candidates)
+        pos += k
     picked = {t for targets in out.values() for t in targets}
+    heard_by: dict[str, list[str]] = {v: [] for v in members}
+    for u in members:
+        for t in reach[u]:
+            heard_by[t].append(u)
     for v in members:
-        if v not in picked:
-            senders = [u for u in members if v in reach[u]]
-            if senders:
-                out[str(rng.choice(senders))].append(v)
+        if v not in picked and heard_by[v]:
+            senders = heard_by[v]
+            out[senders[int(keys[pos] * len(senders))]].append(v)
+        pos += 1
     return Digraph.from_edges(members, out)
 
 
