@@ -145,8 +145,8 @@ class _Collect:
     """The result's wire positions, once decided (a refinement's announce repeats them)."""
     offset: float | None = None
     """The result's vertex offset, in a vertex round (a refinement's announce repeats it)."""
-    waits: dict[str, tuple[str, ...]] = field(default_factory=dict)
-    """Contributor -> whom it told us it still waits for (mpccsas/notice.py)."""
+    waits: dict[str, notice.Notice] = field(default_factory=dict)
+    """Contributor -> what it told us it still waits for (mpccsas/notice.py)."""
     sat_out: set[str] = field(default_factory=set)
     """Contributors whose policy refused the round (they told us; never blamed)."""
     member_gone: bool = False
@@ -356,7 +356,7 @@ class BaseStationMachine:
             return []
         if any(v not in r.plan.members or v == n.sender for v in got.waits_for):
             raise error("notice names a node that is not a member this round")
-        r.waits.setdefault(n.sender, got.waits_for)
+        r.waits.setdefault(n.sender, got)
         return []
 
     def sat_out(self) -> tuple[str, ...]:
@@ -390,10 +390,10 @@ class BaseStationMachine:
         senders told us (mpccsas/notice.py); never more names than missing aggregates.
 
         A missing contributor that told us whom it still waits for is not at fault: the blame
-        follows its notice to those peers, and on through any of them that is missing and
-        waiting too, to the first that is not (it withheld, or said nothing); where notices
-        only lead round in a circle (a leader that split the key: its two camps each wait on
-        the other), to whom the member's own notice names. One that said nothing is named
+        for a group key it lacks (or that did not match a share's) goes to the leader, and for
+        shares follows its notice to their senders, and on through any of them that is missing
+        and waiting too, to the first that is not (it withheld, or said nothing); where notices
+        only lead round in a circle, to whom the member's own notice names. One that said nothing is named
         itself (it kept its aggregate back, or lost it on the way). Of these, the ones most
         missing aggregates lead to are named. One that sat the round out by policy, and the
         dummy (the base station's own service), are never named."""
@@ -405,7 +405,7 @@ class BaseStationMachine:
         waiting = {y: r.waits[y] for y in missing if y in r.waits}
         votes: dict[str, int] = {}
         for y in missing:
-            for v in _roots(y, waiting):
+            for v in _roots(y, waiting, plan.announce.leader):
                 votes[v] = votes.get(v, 0) + 1
         for v in {plan.dummy or "", *r.sat_out}:
             votes.pop(v, None)
@@ -460,10 +460,11 @@ class BaseStationMachine:
         return np.asarray(total, dtype=np.float64)
 
 
-def _roots(member: str, waiting: dict[str, tuple[str, ...]]) -> set[str]:
-    """Where the blame for ``member``'s missing aggregate ends: follow whom each waiting member
-    said it waits for, through members that are waiting too, to those that are not (see
-    BaseStationMachine.suspects); ``member`` itself if it said nothing."""
+def _roots(member: str, waiting: dict[str, notice.Notice], leader: str) -> set[str]:
+    """Where the blame for ``member``'s missing aggregate ends: the leader for a member that
+    waits for the group key; else follow whom each waiting member said it waits for, through
+    members that are waiting too, to those that are not (see BaseStationMachine.suspects);
+    ``member`` itself if it said nothing."""
     roots: set[str] = set()
     seen: set[str] = set()
     stack = [member]
@@ -472,8 +473,11 @@ def _roots(member: str, waiting: dict[str, tuple[str, ...]]) -> set[str]:
         if v in seen:
             continue
         seen.add(v)
-        if v in waiting:
-            stack.extend(waiting[v])
-        else:
+        got = waiting.get(v)
+        if got is None:
             roots.add(v)
-    return roots or set(waiting[member])
+        elif got.key:
+            roots.add(leader)  # a member without the round's key shares with nobody
+        else:
+            stack.extend(got.waits_for)
+    return roots or set(waiting[member].waits_for)

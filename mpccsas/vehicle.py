@@ -328,7 +328,7 @@ class ParticipantMachine:
         out: list[Output] = []
         if r is not None and r.phase in WAITING and now >= r.complain_at:
             r.complain_at = float("inf")
-            out.append(self._notice(r, Notice(self._waits_for(r))))
+            out.append(self._notice(r, self._waits_for(r)))
         if r is not None and r.phase in WAITING and now >= r.nack_at:
             r.nack_at = now + self._resend_after(r.announce)
             r.nacks += 1
@@ -354,16 +354,17 @@ class ParticipantMachine:
             return [r.announce.leader]
         return sorted(r.expected - set(r.vectors) - r.other_key)
 
-    def _waits_for(self, r: _Round) -> tuple[str, ...]:
-        """Whom we name to the base station as still owing us: the leader for a key we lack or
-        that did not match a share's, and the senders of shares that are missing."""
-        who = set(r.expected - set(r.vectors) - r.other_key)
-        if r.phase is Phase.AWAITING_KEY or r.other_key:
-            who.add(r.announce.leader)
-        who.discard(self.node_id)
-        if not who:  # our own leader's key matched nobody's: the senders it did not match
-            who = set(r.other_key)
-        return tuple(sorted(who))
+    def _waits_for(self, r: _Round) -> Notice:
+        """What we tell the base station we still wait for: the group key (we lack it, or a
+        share came under another key than ours: the leader's doing, unless its sender lied),
+        and the senders of shares that are missing. The leader itself names the senders whose
+        key did not match its own."""
+        lead = r.announce.leader
+        key = lead != self.node_id and (r.phase is Phase.AWAITING_KEY or bool(r.other_key))
+        who = set(r.expected - set(r.vectors))
+        if key:
+            who -= r.other_key
+        return Notice(tuple(sorted(who - {self.node_id})), key)
 
     def _notice(self, r: _Round, notice: Notice) -> Nack:
         """A notice to the base station (mpccsas/notice.py), sealed to it like a nack."""

@@ -59,7 +59,8 @@ def build_graph(members: list[str], cfg: GraphConfig, round_hint: int, bridge: d
         candidates = reach[v]
         k = len(candidates)
         if cfg.out_degree and k > cfg.out_degree:
-            ranked = sorted(range(k), key=lambda j, base=pos: keys[base + j])[: cfg.out_degree]
+            mine = keys[pos : pos + k]
+            ranked = sorted(range(k), key=mine.__getitem__)[: cfg.out_degree]
             out[v] = [candidates[j] for j in sorted(ranked)]
         else:
             out[v] = list(candidates)

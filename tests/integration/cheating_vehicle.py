@@ -4,6 +4,9 @@
 (its out-neighbours wait in vain, and nack it in vain). ``--mode liar``: takes part, but adds ``-2^63`` to the ring
 vector it keeps at the wire position of the slowest speed (it knows the group secret, so it
 knows the permutation): the aggregate's minimum lands there and the round's advice is 5 km/h.
+``--mode split-key`` (as the member set's leader, the smallest id): seals one group key to half
+the members and another to the rest. ``--mode withhold-key`` (as the leader): seals the key to
+every member but the last, and answers that one's nacks with nothing.
 Everything else is the real vehicle node (nodes/roles/vehicle.py), options included.
 
 ``python -m tests.integration.cheating_vehicle watch --key K --zone Z --connect EP``: a signed
@@ -20,8 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
+from mpccsas.binding import Binding
 from mpccsas.events import Output
-from mpccsas.messages import Share
+from mpccsas.messages import GroupKey, Share
 from mpccsas.sharing import bytes_source
 from mpccsas.vehicle import VehicleMachine, _Round
 from nodes.net import keys as keyfiles
@@ -49,13 +53,40 @@ class Liar(VehicleMachine):
         return out
 
 
+class SplittingLeader(VehicleMachine):
+    def _start(self, r: _Round) -> list[Output]:
+        out = super()._start(r)
+        other = os.urandom(32)
+        for i, o in enumerate(out):
+            if isinstance(o, GroupKey) and i % 2:
+                bound = Binding("groupkey", self._sealer.zone, o.round_id, self.node_id, o.recipient, r.digest)
+                forged = GroupKey(o.round_id, self.node_id, o.recipient, self._sealer.seal(bound, other))
+                r.sent[o.recipient] = [forged]  # a nack gets the other key again
+                out[i] = forged
+        return out
+
+
+class KeyWithholdingLeader(VehicleMachine):
+    def _start(self, r: _Round) -> list[Output]:
+        out = super()._start(r)
+        keys = [o for o in out if isinstance(o, GroupKey)]
+        if keys:
+            victim = keys[-1].recipient
+            r.sent.pop(victim, None)  # its nacks get nothing
+            out = [o for o in out if not (isinstance(o, GroupKey) and o.recipient == victim)]
+        return out
+
+
+MODES = {"withhold": Withholder, "liar": Liar, "split-key": SplittingLeader, "withhold-key": KeyWithholdingLeader}
+
+
 def _cheat(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="python -m tests.integration.cheating_vehicle")
-    parser.add_argument("--mode", choices=("withhold", "liar"), required=True)
+    parser.add_argument("--mode", choices=sorted(MODES), required=True)
     vehicle.add_arguments(parser)
     args = parser.parse_args(argv)
     model = resolve_model(args.model)
-    cls = Withholder if args.mode == "withhold" else Liar
+    cls = MODES[args.mode]
 
     def make(rt: NodeRuntime, a: argparse.Namespace, _radio: object) -> VehicleMachine:
         return cls(rt.keys.identity.node_id, a.base_id, model, rt.keyring, bytes_source(os.urandom))

@@ -49,7 +49,9 @@ def _events(proc: Proc, name: str) -> list[dict[str, object]]:
     return [e for e in lines if e.get("event") == name]
 
 
-def _fleet(procs: ProcSet, router: Router, tmp_path: Path, mode: str) -> tuple[dict[str, Proc], Proc]:
+def _fleet(
+    procs: ProcSet, router: Router, tmp_path: Path, mode: str, cheater: str = CHEATER
+) -> tuple[dict[str, Proc], Proc]:
     config = _config(tmp_path)
     zone = load_zone(config)
     keys = tmp_path / "keys"
@@ -68,7 +70,7 @@ def _fleet(procs: ProcSet, router: Router, tmp_path: Path, mode: str) -> tuple[d
     for vid, model in zone.vehicle_ids():
         argv = ["--key", str(keys / f"{vid}.key"), "--model", model, "--zone", zone.zone, "--config", str(config),
                 *common]  # fmt: skip
-        module = ("tests.integration.cheating_vehicle", "--mode", mode) if vid == CHEATER else ("nodes.cli", "vehicle")
+        module = ("tests.integration.cheating_vehicle", "--mode", mode) if vid == cheater else ("nodes.cli", "vehicle")
         vehicles[vid] = procs.spawn(python_argv(*module, *argv), vid)
     for proc in vehicles.values():
         proc.wait_ready(60)
@@ -92,6 +94,31 @@ def test_a_withholding_member_is_named_and_sits_out(procs: ProcSet, router: Rout
     ok = [r for r in reports if r["status"] == "ok"]
     assert all(CHEATER not in r["members"] and WAITING in r["members"] and len(r["members"]) == 5 for r in ok), ok  # type: ignore[operator,arg-type]
     assert ok[0]["excluded"] == [CHEATER]
+
+
+LEADER = "R004-1"
+"""The smallest id: the member set's leader, which draws the group key."""
+
+
+@pytest.mark.timeout(180)
+@pytest.mark.parametrize("mode", ["split-key", "withhold-key"])
+def test_a_leader_that_splits_or_withholds_the_key_is_blamed_not_its_victims(
+    procs: ProcSet, router: Router, tmp_path: Path, mode: str
+) -> None:
+    """Before, a splitting leader's members adopted different speeds and the round counted ok,
+    and a withholding leader got its victim and the victim's out-neighbour excluded, never
+    itself. Now every share carries the key's confirmation (members under another key refuse
+    it) and members still waiting tell the base whom for: the leader is named alone, and after
+    two aborts the other five complete rounds."""
+    _, watch = _fleet(procs, router, tmp_path, mode, cheater=LEADER)
+    reports = _reports(watch, 3, 90.0)
+    first_ok = next(i for i, r in enumerate(reports) if r["status"] == "ok")
+    stalled = [r for r in reports[:first_ok] if r["status"] == "aborted"]
+    assert 1 <= len(stalled) <= 2, [(r["status"], r["reason"], r["blamed"]) for r in reports[: first_ok + 1]]
+    assert all(r["blamed"] == [LEADER] for r in stalled), stalled
+    ok = [r for r in reports if r["status"] == "ok"]
+    assert all(LEADER not in r["members"] and len(r["members"]) == 5 for r in ok), ok  # type: ignore[operator,arg-type]
+    assert ok[0]["excluded"] == [LEADER]
 
 
 @pytest.mark.timeout(180)

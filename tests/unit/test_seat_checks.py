@@ -242,10 +242,11 @@ def test_a_notice_from_a_stranger_or_about_a_stranger_is_rejected() -> None:
     assert base.in_progress()
 
 
-@given(st.lists(st.from_regex(r"[A-Za-z0-9_.\-]{1,64}", fullmatch=True), min_size=1, max_size=8, unique=True))
-def test_a_notice_round_trips(ids: list[str]) -> None:
-    assert notice.decode(notice.Notice(tuple(ids)).encode()) == notice.Notice(tuple(ids))
-    assert notice.decode(notice.Notice().encode()).sits_out
+@given(st.lists(st.from_regex(r"[A-Za-z0-9_.\-]{1,64}", fullmatch=True), max_size=8, unique=True), st.booleans())
+def test_a_notice_round_trips(ids: list[str], key: bool) -> None:
+    sent = notice.Notice(tuple(ids), key)
+    assert notice.decode(sent.encode()) == sent
+    assert sent.sits_out == (not ids and not key)
 
 
 @given(st.binary(max_size=80))
