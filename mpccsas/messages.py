@@ -293,7 +293,7 @@ class Place:
 class Seat:
     """One contributor's part of a round, from the base station to it alone: its roster index,
     out- and in-neighbours, the path proving them against the announce's roster root, and the
-    places of its out-neighbours and of the leader (so it can check them against the zone's
+    places of its out- and in-neighbours and of the leader (so it can check them against the zone's
     topology). The leader's seat also lists every member (it seals them the group key).
 
     ``announce`` is the round's announce itself, carried in the seat so that a member gets the
