@@ -9,11 +9,18 @@ JSON and the node logs.
 
 Pass criteria, on the flooded run's fleet.json: (a) every ok round's advice is its oracle;
 (b) ok rounds per second (ok rounds over the span of the rounds' ``t_end``) are at least half the
-baseline's; (c) every node is alive at the end; (d) the nodes counted rejections. A summary
-(frames sent per kind, rejections per reason, rounds with and without the flood, the rate ratio,
-node crashes found in the logs) goes to ``tmp_path/flood_summary.json``, stdout (``pytest -s``) and,
-when ``MPCCSAS_RESULTS_DIR`` is set, ``$MPCCSAS_RESULTS_DIR/flood.json``. It is written before the
-checks, so a failing run still leaves its figures.
+baseline's; (c) every node is alive at the end; (d) the nodes counted rejections; (e) the flood's
+frames reached the checks behind the version, size and layout checks: for each group of
+receivers (:data:`RECEIVERS`: the vehicles and the dummy, the base station, the launcher's
+observer) the well-formed frames from fresh, never certified ids ended ``unknown_sender`` (their
+certificate fetch failed, or a seat from anyone but the base) or ``park_full``, in at least
+:data:`MIN_FRESH_RATIO` of their share of what the flood sent the group (:func:`fresh_view`);
+for the launcher that is the advice frames, sealed to it, getting past the advice layout check;
+(f) no frame but the scheduled ``oversized`` ones was over its key's limit. A summary
+(frames sent per kind, rejections per reason, (e)'s figures per group, rounds with and without
+the flood, the rate ratio, node crashes found in the logs) goes to ``tmp_path/flood_summary.json``,
+stdout (``pytest -s``) and, when ``MPCCSAS_RESULTS_DIR`` is set, ``$MPCCSAS_RESULTS_DIR/flood.json``.
+It is written before the checks, so a failing run still leaves its figures.
 
 Run: ``.venv/bin/python -m pytest -s tests/integration/test_flood.py`` (about a minute on 2 cores:
 ~30 s of baseline rounds, then the 30 s flood).
@@ -30,6 +37,7 @@ from typing import Any
 
 import pytest
 
+from nodes.launch.fleet import OBSERVER_ID
 from nodes.net.zone_config import load as load_zone
 from tests.integration import fleet_harness as harness
 from tests.integration.conftest import Router, start_router
@@ -58,6 +66,27 @@ FLOOD_EXIT_S = FLOOD_S + 30.0
 """After the fleet is done: the flood finishes its paced run, or is stopped (it still reports)."""
 MIN_RATE_RATIO = 0.5
 SPEED_TOLERANCE_KMH = 1e-6
+RECEIVERS: dict[str, tuple[tuple[str, ...], dict[str, tuple[str, ...]]]] = {
+    "vehicles": ((*VEHICLES, harness.DUMMY_ID),
+                 {k: (*VEHICLES, harness.DUMMY_ID) for k in ("share", "seat", "nack")}),
+    "base": ((harness.BASE_ID,), {"aggregate": ("*",), "graph": ("*",), "nack": (harness.BASE_ID,)}),
+    "launcher": ((OBSERVER_ID,), {"report": ("*",), "advice": (OBSERVER_ID,)}),
+}  # fmt: skip
+"""Who in this fleet takes which of the flood's frames: group -> (its nodes, {kind: receivers as the
+flood tallies them}). Nobody subscribes to the announce, result and positions keys (vehicles get
+the announce on their seat key; no bridge runs)."""
+NOT_FLOOD_FRAMES = frozenset({"cert_invalid", "fetch_queue_full", "wildcard_key"})
+"""Counters that are not the flood's frames to a group's keys: certificate replies (the flood's
+junk), fetches not queued, and frames on wildcard keys (counted by every subscriber they match)."""
+FRESH_OUTCOMES = ("unknown_sender", "park_full")
+"""Where a well-formed frame from a never-certified id ends: its fetch fails (or its key's senders
+are known in advance), or the parking budget refuses it. ``auth`` needs a known key: it is not a
+fresh id's outcome (and reflections, forged signatures and mutated frames end there too)."""
+MIN_FRESH_RATIO = 0.75
+"""(e): fresh-id frames' share of a group's counted rejections over their share of what the flood
+sent the group. About 1 when they get past the first checks (the flood's own losses under DROP
+hit every family alike); about 0 for the vehicles and 0.5 for the base station and the launcher
+when the envelopes (or the advice) are of another layout: only their signed reports get through."""
 
 
 @pytest.fixture
@@ -133,6 +162,32 @@ def close(advised: float | None, oracle: float | None) -> bool:
     return advised is not None and oracle is not None and abs(advised - oracle) <= SPEED_TOLERANCE_KMH
 
 
+def fresh_view(flooded: dict[str, Any], flood: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Per group of :data:`RECEIVERS`: frames the flood put on its keys (``sent``) and how many of
+    them were well-formed from fresh ids (``fresh``); what its nodes counted (``counted``, every
+    reason but :data:`NOT_FLOOD_FRAMES`) and how many ended in :data:`FRESH_OUTCOMES`
+    (``fresh_outcomes``); at the base station both less one per member token the flood declared, as
+    it counts a token it cannot certify ``unknown_sender``; ``ratio``, the outcomes' share of what
+    was counted over the fresh frames' share of what was sent (None without figures)."""
+    by_node: dict[str, dict[str, int]] = flooded.get("rejected_by_node") or {}
+    view = {}
+    for group, (nodes, keys) in RECEIVERS.items():
+        sent, fresh = _tally(flood.get("to", {}), keys), _tally(flood.get("fresh", {}), keys)
+        counts = [by_node.get(n, {}) for n in nodes]
+        counted = sum(n for c in counts for reason, n in c.items() if reason not in NOT_FLOOD_FRAMES)
+        outcomes = sum(c.get(reason, 0) for c in counts for reason in FRESH_OUTCOMES)
+        if group == "base":
+            outcomes, counted = max(outcomes - flood.get("tokens", 0), 0), max(counted - flood.get("tokens", 0), 0)
+        ratio = (outcomes / counted) / (fresh / sent) if counted and fresh and sent else None
+        view[group] = {"sent": sent, "fresh": fresh, "counted": counted, "fresh_outcomes": outcomes, "ratio": ratio}
+    return view
+
+
+def _tally(table: dict[str, dict[str, int]], keys: dict[str, tuple[str, ...]]) -> int:
+    """Frames of a flood tally (kind -> receiver -> n) on ``keys`` (kind -> receivers)."""
+    return sum(table.get(kind, {}).get(r, 0) for kind, receivers in keys.items() for r in receivers)
+
+
 def checks(base: dict[str, Any], flooded: dict[str, Any], flood: dict[str, Any]) -> list[str]:
     """The pass criteria, each failure as a sentence (all of them, not only the first)."""
     failures = []
@@ -154,6 +209,13 @@ def checks(base: dict[str, Any], flooded: dict[str, Any], flood: dict[str, Any])
     rejected = flooded["rejected"]
     if not isinstance(rejected, dict) or not sum(rejected.values()) > 0:
         failures.append(f"(d) no rejection counted: rejected = {rejected}")
+    for group, figures in fresh_view(flooded, flood).items():
+        if figures["ratio"] is None or figures["ratio"] < MIN_FRESH_RATIO:
+            failures.append(f"(e) {group}: well-formed frames from fresh ids did not end {'/'.join(FRESH_OUTCOMES)} "
+                            f"(ratio {figures['ratio']} < {MIN_FRESH_RATIO}): {figures}")  # fmt: skip
+    over, oversized = flood.get("over_limit"), flood.get("families", {}).get("oversized", 0)
+    if over is None or over > oversized:
+        failures.append(f"(f) {over} frames over their key's limit, of which {oversized} scheduled oversized")
     return failures
 
 
@@ -182,6 +244,7 @@ def test_flood_changes_no_advice_and_kills_no_node(procs: ProcSet, tmp_path: Pat
     flood = procs.spawn(
         python_argv("tests.integration.flood", "--connect", router.endpoint, "--zone", ZONE.zone,
                     "--ids", ",".join([*VEHICLES, harness.DUMMY_ID]), "--base-id", harness.BASE_ID,
+                    "--driver", OBSERVER_ID,
                     "--per-kind", str(PER_KIND), "--duration", str(FLOOD_S), "--wait-s", str(FLOOD_WAIT_S),
                     "--out", str(flood_json)),
         "flood",
@@ -197,6 +260,7 @@ def test_flood_changes_no_advice_and_kills_no_node(procs: ProcSet, tmp_path: Pat
         "rounds": ROUNDS, "period_s": PERIOD_S, "per_kind": PER_KIND, "flood_duration_s": FLOOD_S,
         "flood_exit": flood_code, "sent": attack.get("sent"), "flood": attack,
         "rejected": flooded.get("rejected"), "rejected_by_node": flooded.get("rejected_by_node"),
+        "fresh_by_group": fresh_view(flooded, attack),
         "baseline": base, "flooded": flooded,
         "rate_ratio": flood_rate / base_rate if base_rate and flood_rate is not None else None,
     }  # fmt: skip
