@@ -16,6 +16,7 @@ at the base station's decision instead.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import time
 from collections.abc import Sequence
@@ -239,8 +240,10 @@ def _overlapped(views: dict[int, RoundView], round_ids: Sequence[int]) -> int:
     announced the next round (the period was shorter than the round: the figures then include
     queueing behind the next round)."""
     count = 0
+    ordered = sorted(views)
+    after = dict(itertools.pairwise(ordered))  # round ids follow the clock: the next id, not id + 1
     for rid in round_ids:
-        this, following = views.get(rid), views.get(rid + 1)
+        this, following = views.get(rid), views.get(after.get(rid, -1))
         if this is None or following is None or following.report is None or not this.advice:
             continue
         if max(a["t"] for a in this.advice.values()) > following.report["t_announce"]:

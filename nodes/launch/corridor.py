@@ -43,7 +43,7 @@ from nodes.launch.demo import (
 from nodes.launch.fleet import OBSERVER_ID, Fleet
 from nodes.launch.procs import Proc, embedded_router
 from nodes.net import lifecycle, topics, zconfig
-from nodes.net.freshness import BridgeRuns, Verdict
+from nodes.net.freshness import BridgeRuns
 from nodes.net.output import console
 from nodes.net.runtime import Item, NodeRuntime
 from nodes.net.zone_config import ZoneConfig, station_ids
@@ -99,14 +99,11 @@ class CorridorLauncher:
 
     def on_positions(self, link: ZoneLink, item: Item) -> None:
         assert link.rt is not None
-        body = link.rt.decode_bridge_report(item, "positions")
-        if body is None:
+        fresh = link.rt.decode_fresh_bridge_report(item, "positions", self.runs)
+        if fresh is None:
             return
-        verdict = self.runs.check(body, time.time())
-        if verdict is Verdict.STALE:
-            link.rt.count("stale", "positions of an earlier bridge run")
-            return
-        if verdict is Verdict.NEW:
+        body, new_run = fresh
+        if new_run:
             self.epoch = 0  # a new run's epochs start again
             self._pending.clear()
         epoch = body["epoch"]

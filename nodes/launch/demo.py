@@ -28,7 +28,7 @@ from nodes.launch.fleet import BASE_ID, DUMMY_ID, OBSERVER_ID, Fleet
 from nodes.launch.procs import Proc, embedded_router, spawn
 from nodes.launch.starter import METHODS
 from nodes.net import lifecycle, topics, zconfig
-from nodes.net.freshness import BridgeRuns, Verdict
+from nodes.net.freshness import BridgeRuns
 from nodes.net.output import console, write_json
 from nodes.net.runtime import Item, NodeRuntime
 from nodes.net.zone_config import load as load_zone
@@ -138,14 +138,11 @@ class Launcher:
         rt.subscribe(topics.positions(rt.zone), "positions")
 
     def on_positions(self, item: Item) -> None:
-        body = self.rt.decode_bridge_report(item, "positions")
-        if body is None:
+        fresh = self.rt.decode_fresh_bridge_report(item, "positions", self.runs)
+        if fresh is None:
             return
-        verdict = self.runs.check(body, time.time())
-        if verdict is Verdict.STALE:
-            self.rt.count("stale", "positions of an earlier bridge run")
-            return
-        if verdict is Verdict.NEW:
+        body, new_run = fresh
+        if new_run:
             self.epoch = 0  # a new run's epochs start again
         if body["epoch"] <= self.epoch:
             return

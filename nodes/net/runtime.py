@@ -39,7 +39,7 @@ from mpccsas import certs, checkin, codec
 from mpccsas.auth import KeyDirectory, Keyring
 from mpccsas.errors import AuthError, CodecError, ConfigError, MpccsasError
 from mpccsas.messages import Abort, Aggregate, Announce, GroupKey, Message, Nack, Result, Seat, Share, valid_id
-from nodes.net import lifecycle, limits, reports, topics
+from nodes.net import freshness, lifecycle, limits, reports, topics
 from nodes.net.inbox import Counters, Inbox, Item
 from nodes.net.keys import NodeKeys
 
@@ -452,6 +452,23 @@ class NodeRuntime:
             self.count("role", f"{kind} from {sender}, a {role} node")
             return None
         return body
+
+    def decode_fresh_bridge_report(
+        self, item: Item, kind: str, runs: freshness.BridgeRuns, zone: str | None = None
+    ) -> tuple[dict[str, Any], bool] | None:
+        """A bridge report as :meth:`decode_bridge_report` gives it, of the bridge run ``runs``
+        follows or a fresh new one (nodes/net/freshness.py): (body, whether a new run began),
+        or None once counted (an earlier run's replay as ``stale``)."""
+        body = self.decode_bridge_report(item, kind, zone)
+        if body is None:
+            return None
+        verdict = runs.check(body, time.time())
+        if verdict is freshness.Verdict.STALE:
+            # Epochs restart at 1 every run: one replayed report of an earlier run, taken by its
+            # epoch, would make every genuine one stale (a lockstep zone stops, a car is stranded).
+            self.count("stale", f"{kind} of bridge run {codec.show(body.get('run'))}, not a fresh one")
+            return None
+        return body, verdict is freshness.Verdict.NEW
 
     def decode_advice(self, item: Item) -> tuple[str, dict[str, Any]] | None:
         """Open an advice frame sealed to us (nodes/net/reports.py) like :meth:`decode`."""

@@ -24,7 +24,7 @@ from mpccsas.errors import ConfigError, MpccsasError
 from mpccsas.events import Accepted, Decided, Output, RoundFailed
 from mpccsas.graph import Digraph
 from mpccsas.messages import MESSAGE_TYPES, Abort, Announce, Result, valid_id
-from nodes.net import freshness, lifecycle, topics, transcript, zconfig
+from nodes.net import lifecycle, topics, transcript, zconfig
 from nodes.net.freshness import BridgeRuns
 from nodes.net.keys import load
 from nodes.net.runtime import Item, NodeRuntime, run_loop
@@ -274,16 +274,11 @@ class BaseNode:
 
     def _on_graph(self, item: Item) -> None:
         """A V2V graph snapshot, signed by the zone's SUMO bridge (role ``bridge``)."""
-        body = self.rt.decode_bridge_report(item, "graph")
-        if body is None:
+        fresh = self.rt.decode_fresh_bridge_report(item, "graph", self.bridge_runs)
+        if fresh is None:
             return
-        verdict = self.bridge_runs.check(body, time.time())
-        if verdict is freshness.Verdict.STALE:
-            # Epochs restart at 1 every run: one replayed graph of an earlier run, taken by its
-            # epoch, would make every genuine one stale and stop a lockstep zone.
-            self.rt.count("stale", f"graph of bridge run {codec.show(body.get('run'))}, not a fresh one")
-            return
-        if verdict is freshness.Verdict.NEW:
+        body, new_run = fresh
+        if new_run:
             self.bridge_graph, self.bridge_epoch = None, 0  # a new run's epochs start again
         epoch = body["epoch"]
         if epoch <= self.bridge_epoch and self.bridge_graph is not None:

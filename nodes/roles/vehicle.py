@@ -26,7 +26,7 @@ from mpccsas.policy import Policy
 from mpccsas.sharing import bytes_source
 from mpccsas.vehicle import ParticipantMachine, VehicleMachine
 from nodes.net import lifecycle, reports, topics, transcript, zconfig
-from nodes.net.freshness import BridgeRuns, Verdict
+from nodes.net.freshness import BridgeRuns
 from nodes.net.keys import NodeKeys, load
 from nodes.net.runtime import Item, NodeRuntime, run_loop
 from nodes.net.transcript import Transcript
@@ -233,14 +233,13 @@ class ParticipantNode:
         self.move_to = self.placement.observe(zone, body["epoch"], body["participants"])
 
     def _on_graph(self, item: Item) -> None:
-        body = self.rt.decode_bridge_report(item, "graph")
-        if body is None or self.radio is None:
+        if self.radio is None:
             return
-        verdict = self.graph_runs.check(body, time.time())
-        if verdict is Verdict.STALE:
-            self.rt.count("stale", f"graph of bridge run {codec.show(body.get('run'))}, not a fresh one")
+        fresh = self.rt.decode_fresh_bridge_report(item, "graph", self.graph_runs)
+        if fresh is None:
             return
-        if verdict is Verdict.NEW:
+        body, new_run = fresh
+        if new_run:
             self.radio.reset()  # a new bridge run: its epochs start again
         self.radio.add(body["epoch"], body["out"], body["members"])
         per = body.get("per", {})

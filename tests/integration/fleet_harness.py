@@ -487,9 +487,13 @@ def _inject(args: argparse.Namespace) -> int:
             session.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
         # Stay (serving the rogue certificate, holding the tokens) while the next rounds run, so
         # every node has handled what we sent, and fetched the rogue certificate, before we go.
+        later: set[int] = set()
         for message in frames():
-            if isinstance(message, Announce) and message.round_id >= r + 3:
-                break
+            # Three more rounds (counted: round ids follow the base's clock, not one another).
+            if isinstance(message, Announce) and message.round_id > r:
+                later.add(message.round_id)
+                if len(later) >= 3:
+                    break
         sent = [{"label": label, "key": key, "target": target} for label, key, target, _ in payloads]
         sent += [{"label": "member token without a vehicle certificate", "key": topics.member(zone, i),
                   "target": TARGET_BASE} for i in TOKEN_IDS]  # fmt: skip
