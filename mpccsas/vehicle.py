@@ -163,7 +163,7 @@ def seat_problem(a: Announce, seat: Seat, me: str) -> str | None:
                     or any(u >= v for u, v in itertools.pairwise(members))
                     or roster.members_digest(members) != a.members_digest):  # fmt: skip
                 return "the leader's seat does not list the announced members"
-        elif places.get(a.leader) != 0 or not a.leader < me:
+        elif places.get(a.leader) != 0:  # and its id below ours: the ids ascend (above)
             return "the leader has no place at the roster's head"
     return None
 

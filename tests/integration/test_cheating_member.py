@@ -126,8 +126,8 @@ def test_a_lying_member_cannot_push_the_advice_out_of_the_safe_band(
     procs: ProcSet, router: Router, tmp_path: Path
 ) -> None:
     vehicles, watch = _fleet(procs, router, tmp_path, "liar")
-    reports = _reports(watch, 6, 90.0)
-    assert len([r for r in reports if r["status"] == "ok"]) >= 6
+    reports = _reports(watch, 8, 90.0)  # 8: a loaded vehicle may still have the last few in flight
+    assert len([r for r in reports if r["status"] == "ok"]) >= 8
     for vid, proc in vehicles.items():
         assert proc.stop() == 0, (vid, proc.stderr_tail())
         if vid == CHEATER:

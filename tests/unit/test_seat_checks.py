@@ -102,6 +102,65 @@ def test_a_forged_roster_is_refused_at_the_seat(name: str, order: list[str], sea
     assert expect in outcome_of(parts[seat_of], forged[seat_of]), name
 
 
+def test_an_in_neighbour_without_a_proved_place_is_a_seat_error() -> None:
+    _, base, _parts = build()
+    order = sorted(IDS[:4])
+    a, forged = forge(honest_announce(base), order, ring(order))
+    seat = forged[order[1]]
+    (pred,) = seat.ins
+    stripped = dataclasses.replace(seat, places=tuple(p for p in seat.places if p.node != pred))
+    assert seat_problem(a, seat, order[1]) is None
+    assert seat_problem(a, stripped, order[1]) == "an in-neighbour has no place in the roster"
+
+
+def test_a_vehicle_seated_past_the_member_count_is_a_seat_error() -> None:
+    """A roster of four vehicles announced as three members and a dummy: the fourth vehicle
+    sits in the dummy's place, where no member is counted."""
+    _, base, _parts = build()
+    order = sorted(IDS[:4])
+    a, forged = forge(honest_announce(base), order, ring(order))
+    lied = dataclasses.replace(a, n_members=3, n_contributors=4, dummy="dummy",
+                               members_digest=roster.members_digest(order[:3]))  # fmt: skip
+    z = order[2]  # its ring successor is the vehicle at index 3
+    assert seat_problem(lied, dataclasses.replace(forged[z], announce=lied), z) == (
+        "a member's place is outside the member count, or shared"
+    )
+
+
+def test_with_no_policy_at_all_a_member_that_hears_no_one_still_refuses() -> None:
+    rng = np.random.default_rng(2)
+    krs = make_keyrings([*IDS, "base", "dummy"], rng)
+    bare = VehicleMachine(IDS[0], "base", dict(FLEET)[IDS[0]], krs[IDS[0]], numpy_source(rng), policy=None)
+    _, base, _parts = build()
+    order = [IDS[0], X, Y]
+    _a, forged = forge(honest_announce(base), order, {IDS[0]: (X,), X: (Y,), Y: (X,)})
+    assert outcome_of(bare, forged[IDS[0]]) == "refused: in_neighbours"
+
+
+def test_a_share_that_came_before_the_key_is_checked_against_it_when_it_comes() -> None:
+    """A member still waiting for the key takes shares and checks each one's key confirmation
+    once the key is in: one sealed under another key is dropped, not summed."""
+    link, _base, parts = build()
+    leader = min(IDS)
+    rng = np.random.default_rng(9)
+    parts[leader] = SplittingLeader(leader, "base", dict(FLEET)[leader], link.keyrings[leader], numpy_source(rng),
+                                    policy=Policy(role_of=ROLES.get))  # fmt: skip
+    victim = IDS[3]  # the splitting leader gives it the other key
+    held: list[GroupKey] = []
+
+    def hold(to: str, m: object) -> bool:
+        if isinstance(m, GroupKey) and to == victim and not held:
+            held.append(m)
+            return True
+        return False
+
+    link.drop = hold
+    outcome = link.run_round(IDS, _complete())
+    assert held and outcome.decided is None
+    mismatched = [r for r in outcome.rejected if r.reason == "share under another group key than ours"]
+    assert mismatched and all(r.round_id != -1 for r in mismatched)
+
+
 def test_emptied_in_neighbours_are_refused_whatever_the_policy() -> None:
     """X shares with Y and hears no one: its aggregate would be its kept share, and kept + the
     share Y gets = X's masked curve. Refused even by a vehicle with no policy of its own."""
@@ -120,6 +179,33 @@ def test_an_undeclared_dummy_or_a_stranger_in_the_roster_is_refused_by_identity(
         _a, forged = forge(honest, order, ring(order))
         _, _, fresh = build(mask=MaskMode.AFFINE)
         assert outcome_of(fresh[X], forged[X]) == "refused: identity", stranger
+
+
+def test_a_declared_dummy_that_is_not_a_certified_dummy_is_refused() -> None:
+    """The announce may name any id as its dummy: a member shares with it only if its
+    certificate says ``dummy`` (here the bridge's, an observer of the road)."""
+    _, base, _parts = build(mask=MaskMode.AFFINE)
+    order = [X, Y, IDS[4]]
+    out = {X: (Y, "bridge"), Y: (IDS[4],), IDS[4]: (X,)}
+    _a, forged = forge(honest_announce(base), order, out, dummy="bridge")
+    _, _, fresh = build(mask=MaskMode.AFFINE)
+    assert outcome_of(fresh[X], forged[X]) == "refused: identity"
+    _a, forged = forge(honest_announce(base), order, {**out, X: (Y, "dummy")}, dummy="dummy")
+    _, _, fresh = build(mask=MaskMode.AFFINE)
+    assert outcome_of(fresh[X], forged[X]) == "shares"
+
+
+def test_a_zone_can_ask_for_more_in_neighbours() -> None:
+    """``[policy] min_in = 2``: a ring member (one in-neighbour) refuses; a complete graph's does not."""
+    strict = Policy(role_of=ROLES.get, masks=frozenset(MaskMode), min_in=2)
+    _, base, parts = build(MaskMode.AFFINE, policy=strict)
+    out = base.start_round(IDS, Digraph.ring(IDS), 0.0)
+    seat = next(m for m in out if isinstance(m, Seat) and m.node == X)
+    assert outcome_of(parts[X], seat) == "refused: in_neighbours"
+    _, base, parts = build(MaskMode.AFFINE, policy=strict)
+    out = base.start_round(IDS, _complete(), 0.0)
+    seat = next(m for m in out if isinstance(m, Seat) and m.node == X)
+    assert outcome_of(parts[X], seat) == "shares"
 
 
 def test_the_declared_dummy_is_a_sink_only() -> None:
@@ -208,6 +294,21 @@ def test_two_lost_aggregates_name_those_two_members_only() -> None:
     outcome = link.run_round(IDS, _complete())
     assert outcome.decided is None
     assert set(base.suspects()) == lost
+
+
+def test_the_peer_most_missing_aggregates_lead_to_is_named_not_every_suspect() -> None:
+    """A withholder two members wait for, and elsewhere one aggregate lost on the way: the
+    withholder (two missing aggregates lead to it) is named, the unlucky member (one) is not."""
+    link, base, _ = build()
+    withholder, lost = IDS[1], IDS[4]
+    out = {v: [IDS[(i + 1) % len(IDS)]] for i, v in enumerate(IDS)}
+    out[withholder] = [IDS[2], IDS[3]]
+    link.drop = lambda _to, m: (
+        (isinstance(m, Share) and m.sender == withholder) or (isinstance(m, Aggregate) and m.sender == lost)
+    )
+    outcome = link.run_round(IDS, Digraph.from_edges(IDS, out))
+    assert outcome.decided is None
+    assert base.suspects() == (withholder,)
 
 
 def test_a_member_that_sits_out_by_policy_aborts_the_round_at_once_and_is_never_blamed() -> None:
