@@ -407,7 +407,7 @@ class BaseStationMachine:
         for y in missing:
             for v in _roots(y, waiting, plan.announce.leader):
                 votes[v] = votes.get(v, 0) + 1
-        for v in {plan.dummy or "", *r.sat_out}:
+        for v in {plan.dummy or "", *r.sat_out}:  # a sat-out member another's notice names, too
             votes.pop(v, None)
         if not votes:
             return ()

@@ -11,8 +11,10 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 
 from mpccsas.basestation import BaseStationMachine, RoundParams
+from mpccsas.errors import CodecError
 from mpccsas.graph import Digraph
 from mpccsas.messages import Announce, MaskMode, Seat
 from nodes.net.zone_config import GraphConfig, PolicyConfig
@@ -148,3 +150,22 @@ def test_the_picks_follow_the_epoch_not_the_round_id() -> None:
     assert len(graphs) == 1
     assert dataclasses.replace(CFG, topology="ring").topology == "ring" and graph_hint(
         dataclasses.replace(CFG, topology="ring"), 9, EPOCH) == 9  # fmt: skip
+
+
+# ---------------------------------------------------------------- the announce's left_out on the wire
+
+
+def test_left_out_round_trips_and_other_announces_keep_their_bytes() -> None:
+    import msgpack
+
+    from mpccsas import codec
+    from tests.unit.test_codec_auth import announce as make
+
+    a = make(left_out=("car01", "car07"))
+    assert codec.decode_message(codec.encode_message(a, "base"))[1] == a
+    assert b"lx" not in codec.encode_body(make())
+    body = msgpack.unpackb(codec.encode_body(make()))
+    for bad in ([], ["car07", "car01"], ["a"], ["base"], [1], "car01", ["x" * 65]):
+        body["lx"] = bad
+        with pytest.raises(CodecError, match=r"lx|left_out"):
+            codec.decode_body(codec.Kind.ANNOUNCE, msgpack.packb(body))

@@ -311,6 +311,38 @@ def test_the_peer_most_missing_aggregates_lead_to_is_named_not_every_suspect() -
     assert base.suspects() == (withholder,)
 
 
+def test_a_member_that_sat_out_is_not_named_even_where_a_notice_names_it() -> None:
+    link, base, _parts = build()
+    out = base.start_round(IDS, Digraph.ring(IDS), 0.0)
+    (a,) = [m for m in out if isinstance(m, Announce)]
+    from mpccsas import codec
+    from mpccsas.binding import Binding
+
+    def notice_from(v: str, n: notice.Notice) -> Nack:
+        kr = link.keyrings[v]
+        bound = Binding("nack", kr.zone, a.round_id, v, "base", codec.announce_digest(a))
+        return Nack(a.round_id, v, "base", kr.seal(bound, n.encode()))
+
+    succ = IDS[(IDS.index(X) + 1) % len(IDS)]
+    assert base.handle(notice_from(succ, notice.Notice((X,))), 0.0, succ) == []  # it waits for X's share
+    assert any(
+        getattr(o, "reason", "").startswith("sat out") for o in base.handle(notice_from(X, notice.Notice()), 0.0, X)
+    )
+    assert X not in base.suspects() and succ not in base.suspects()
+
+
+def test_the_dummy_is_never_named() -> None:
+    """It is the base station's own service: its lost aggregate names nobody."""
+    link, base, _ = build(MaskMode.AFFINE, Policy(role_of=ROLES.get, masks=frozenset(MaskMode), min_out=0))
+    sinks = {v: [IDS[(i + 1) % len(IDS)]] for i, v in enumerate(IDS)}
+    sinks[IDS[2]] = []  # a sink: the base seats the dummy as its out-neighbour
+    sinks[IDS[1]] = [IDS[2], IDS[3]]  # (and its successor still hears someone)
+    link.drop = lambda _to, m: isinstance(m, Aggregate) and m.sender == "dummy"
+    outcome = link.run_round(IDS, Digraph.from_edges(IDS, sinks))
+    assert outcome.decided is None and base.plan is not None and base.plan.dummy == "dummy"
+    assert base.missing() == ("dummy",) and base.suspects() == ()
+
+
 def test_a_member_that_sits_out_by_policy_aborts_the_round_at_once_and_is_never_blamed() -> None:
     link, base, parts = build()
     strict = Policy(role_of=ROLES.get, grid=SpeedGrid(5.0, 140.0, 99))  # not the zone's grid: it refuses
@@ -357,3 +389,14 @@ def test_any_other_bytes_are_a_codec_error_or_a_valid_notice(data: bytes) -> Non
     except CodecError:
         return
     assert notice.decode(got.encode()) == got
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [b"", b"\x02", b"\x01", b"\x01\x00", b"\x01\x02\x01a", b"\x01\x00\x01a\x01a", b"\x01\x00\x05ab", b"\x01\x00\x01*"],
+)
+def test_a_notice_that_says_nothing_twice_or_badly_is_a_codec_error(payload: bytes) -> None:
+    """Waiting for nobody (a second encoding of "sits out"), an unknown flag, one id twice,
+    a truncated or invalid id."""
+    with pytest.raises(CodecError, match="notice"):
+        notice.decode(payload)
