@@ -400,3 +400,28 @@ def test_a_notice_that_says_nothing_twice_or_badly_is_a_codec_error(payload: byt
     a truncated or invalid id."""
     with pytest.raises(CodecError, match="notice"):
         notice.decode(payload)
+
+
+@pytest.mark.parametrize("topology", ["ring", "random-out", "complete"])
+def test_in_neighbours_the_topology_does_not_give_are_refused(topology: str) -> None:
+    """The same seat with one in-neighbour swapped for another member (with that member's real
+    place), or one left out: the configured topology's check refuses it."""
+    from nodes.net.zone_config import GraphConfig
+    from nodes.roles.topology import build_graph, graph_check
+
+    cfg = GraphConfig(topology, 2, 5)
+    ids = sorted(f"v{i:02d}" for i in range(10))
+    base = BaseStationMachine("base", _params(), dummy_id="dummy")
+    out = base.start_round(ids, build_graph(ids, cfg, base.next_round_id, None), 0.0)
+    (a,) = [m for m in out if isinstance(m, Announce)]
+    seats_by = {m.node: m for m in out if isinstance(m, Seat)}
+    victim = ids[4]
+    seat, check = seats_by[victim], graph_check(cfg, victim)
+    assert check is not None and check(a, seat) is None
+    strangers = [u for u in ids if u != victim and u not in seat.ins]
+    if strangers:
+        place = next(p for s in seats_by.values() for p in s.places if p.node == strangers[0])
+        edited = dataclasses.replace(seat, ins=(strangers[0], *seat.ins[1:]), places=(*seat.places, place))
+    else:
+        edited = dataclasses.replace(seat, ins=seat.ins[1:])
+    assert check(a, edited) == "graph"
