@@ -169,3 +169,37 @@ def test_left_out_round_trips_and_other_announces_keep_their_bytes() -> None:
         body["lx"] = bad
         with pytest.raises(CodecError, match=r"lx|left_out"):
             codec.decode_body(codec.Kind.ANNOUNCE, msgpack.packb(body))
+
+
+def test_more_left_out_than_the_zone_allows_is_refused_even_far_from_a_member() -> None:
+    """Five of sixteen (the zone allows 25 %: four), none of them near car00."""
+    out = road()
+    left = CARS[-5:]
+    members, graph = round_members_for([v for v in CARS if v not in left], CFG, POLICY, EPOCH, out)
+    a, seats = announce(members, graph, left)
+    assert truths(out)[CARS[0]].check(a, seats[CARS[0]]) == "left_out"
+    fewer = CARS[-4:]
+    members, graph = round_members_for([v for v in CARS if v not in fewer], CFG, POLICY, EPOCH, out)
+    a, seats = announce(members, graph, fewer)
+    assert truths(out)[CARS[0]].check(a, seats[CARS[0]]) is None
+
+
+def test_leaving_out_a_car_the_bridge_does_not_list_is_refused() -> None:
+    out = road()
+    members, graph = round_members_for(CARS, CFG, POLICY, EPOCH, out)
+    a, seats = announce(members, graph, ["nobody"])
+    assert truths(out)[CARS[3]].check(a, seats[CARS[3]]) == "graph"
+
+
+def test_a_member_list_that_is_not_the_road_s_is_refused_even_where_a_member_s_edges_are() -> None:
+    """One more car in the roster, far from car02, sharing with the far end of the road: car02's
+    own edges are the rule's, but the member list (its count and digest) is not."""
+    out = road()
+    members, graph = round_members_for(CARS, CFG, POLICY, EPOCH, out)
+    extra = "zz-stranger"
+    edges = {**{v: list(graph.out[v]) for v in members}, extra: [CARS[-1]]}
+    edges[CARS[-1]] = [*edges[CARS[-1]], extra]
+    a, seats = announce([*members, extra], Digraph.from_edges([*members, extra], edges), [])
+    v = CARS[2]
+    assert sorted(seats[v].out) == sorted(graph.out[v])
+    assert truths(out)[v].check(a, seats[v]) == "graph"
