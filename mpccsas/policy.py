@@ -101,7 +101,7 @@ class Policy:
         real = [t for t in seat.out if t != a.dummy]
         if len(real) < self.min_out:
             return "out_neighbours"
-        if len([t for t in seat.ins if t != a.dummy]) < self.min_in:
+        if len(seat.ins) < self.min_in:  # all vehicles: the dummy sends no shares (seat_problem)
             return "in_neighbours"
         if self.graph_check is not None:
             return self.graph_check(a, seat)

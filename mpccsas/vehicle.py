@@ -751,7 +751,7 @@ class VehicleMachine(ParticipantMachine):
         policy = None if self._policy is None else self._policy.refusal(a, seat)
         if policy is not None:
             return policy
-        if not [t for t in seat.ins if t != a.dummy]:
+        if not seat.ins:  # (the dummy is never one: seat_problem)
             return "in_neighbours"  # whatever the policy: our aggregate would be our kept share alone
         return self._current().refine_problem
 
